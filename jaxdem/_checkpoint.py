@@ -1,0 +1,123 @@
+"""Saving a whole :class:`Simulation` to one HDF5 snapshot, and loading it back.
+
+Every leaf of the state and parameter pytrees is stored under its key path
+(``state/pos``, ``state/contacts/pairs/slip``, ``params/material/k_n``, ...)
+with its exact dtype; the static :class:`System` is stored as JSON. Loading
+rebuilds the same pytree, so a resumed run continues bit for bit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _io
+from ._contact import ContactModel
+from ._integrate import initial_history
+from ._material import Material
+from ._neighbors import NeighborConfig, NeighborList
+from ._simulation import Simulation, make_state
+from ._system import Params, System
+from ._walls import Walls
+
+__all__ = ["save_simulation", "load_simulation", "system_to_json", "system_from_json"]
+
+FORMAT = "jaxdem-snapshot-1"
+
+
+def _name(path) -> str:
+    out = []
+    for key in path:
+        if isinstance(key, jax.tree_util.GetAttrKey):
+            out.append(key.name)
+        elif isinstance(key, jax.tree_util.SequenceKey):
+            out.append(str(key.idx))
+        elif isinstance(key, jax.tree_util.DictKey):
+            out.append(str(key.key))
+        else:
+            out.append(str(key))
+    return "/".join(out)
+
+
+def system_to_json(system: System) -> dict:
+    return {
+        "neighbors": dataclasses.asdict(system.neighbors),
+        "model": dataclasses.asdict(system.model),
+    }
+
+
+def system_from_json(data: dict) -> System:
+    nb = dict(data["neighbors"])
+    if nb.get("periodic_box") is not None:
+        nb["periodic_box"] = tuple(nb["periodic_box"])
+    return System(neighbors=NeighborConfig(**nb), model=ContactModel(**data["model"]))
+
+
+def save_simulation(path, sim: Simulation, attrs: dict | None = None) -> Path:
+    """Write ``sim`` (state, parameters, structure) atomically to ``path``."""
+    arrays = {}
+    for prefix, tree in (("state", sim.state), ("params", sim.params)):
+        for p, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+            arrays[f"{prefix}/{_name(p)}"] = np.asarray(leaf)
+    meta = {
+        "format": FORMAT,
+        "system": system_to_json(sim.system),
+        "n": sim.state.n,
+        "n_walls": sim.params.walls.count,
+        "dtype": str(sim.state.pos.dtype),
+        "time": float(sim.state.time),
+        "step": int(sim.state.step_count),
+    }
+    return _io.write_snapshot(path, arrays, {"jaxdem": meta, **(attrs or {})})
+
+
+def _template(n: int, n_walls: int, system: System, dtype) -> Simulation:
+    state = make_state(np.arange(3 * n).reshape(n, 3), 1.0, masses=1.0, dtype=dtype)
+    k = system.neighbors.capacity
+    nbrs = NeighborList(
+        idx=jnp.zeros((k, n), jnp.int32),
+        ref_pos=state.pos,
+        overflow=jnp.asarray(False),
+        n_builds=jnp.asarray(0, jnp.int32),
+        max_count=jnp.asarray(0, jnp.int32),
+        max_occupancy=jnp.asarray(0, jnp.int32),
+    )
+    state = dataclasses.replace(state, nbrs=nbrs, contacts=initial_history(n, k, n_walls, dtype))
+    w = n_walls
+    ones = np.ones((w,))
+    walls = Walls(
+        point=np.zeros((w, 3)),
+        normal=np.zeros((w, 3)),
+        amplitude=np.zeros((w, 3)),
+        omega=np.zeros((w,)),
+        phase=np.zeros((w,)),
+        material=Material(k_n=ones, e_n=ones, k_t=ones),
+    )
+    params = Params(material=Material(k_n=1.0), walls=walls, gravity=(0, 0, 0), dt=1.0)
+    return Simulation(state=state, params=params, system=system)
+
+
+def load_simulation(path) -> tuple[Simulation, dict]:
+    """Read a snapshot written by :func:`save_simulation`; returns ``(sim, attrs)``."""
+    arrays, attrs = _io.read_snapshot(path)
+    meta = attrs.get("jaxdem")
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a jaxdem simulation snapshot ({FORMAT}).")
+    system = system_from_json(meta["system"])
+    template = _template(meta["n"], meta["n_walls"], system, np.dtype(meta["dtype"]))
+    out = []
+    for prefix, tree in (("state", template.state), ("params", template.params)):
+        flat, treedef = jax.tree_util.tree_flatten_with_path(tree)
+        leaves = []
+        for p, _ in flat:
+            key = f"{prefix}/{_name(p)}"
+            if key not in arrays:
+                raise ValueError(f"{path}: missing dataset {key!r}; the file is incomplete.")
+            leaves.append(jnp.asarray(arrays[key]))
+        out.append(jax.tree_util.tree_unflatten(treedef, leaves))
+    sim = Simulation(state=out[0], params=out[1], system=system)
+    return sim, attrs

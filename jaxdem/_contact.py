@@ -1,0 +1,210 @@
+"""The soft-sphere contact law, written for one contact (physics.md Sect. 2).
+
+All functions broadcast over any number of trailing contact axes; vectors are
+component-first, shape ``(3, ...)``. The law is evaluated from the side of
+particle ``p`` with ``n_hat`` pointing from ``p`` to its neighbour ``n``
+(another particle, or a wall treated as a neighbour of infinite mass and
+radius). It returns the force and moment *on p*; the neighbour receives
+exactly the opposite force and moment.
+
+Sources: normal and tangential spring-dashpot with history and Coulomb limit,
+Schwartz, Richardson & Michel 2012 (Granular Matter 14:363); rolling and
+twisting spring-dashpot-slider, Zhang et al. 2017 (Icarus 294:98).
+"""
+
+from __future__ import annotations
+
+from typing import Literal, NamedTuple
+
+import equinox as eqx
+import jax.numpy as jnp
+from jax import Array
+
+from . import _vec as V
+from ._material import Material, damping_factor
+
+__all__ = ["ContactModel", "ContactHistory", "ContactGeometry", "contact_law"]
+
+
+class ContactModel(eqx.Module):
+    """Static choice of contact sub-models (resolved at trace time).
+
+    Attributes:
+        friction: Coulomb-limit rule. ``"cundall"`` (default) rescales the
+            tangential spring so that ``|F_T| = mu_s |F_N|`` (Cundall-Strack
+            truncation, continuous, smooth gradients). ``"reset"`` is
+            pkdgrav's rule (Schwartz et al. 2012 with b = 0): the spring is
+            set to zero and ``F_T = min(mu_s |F_N|, C_t |u_t|) t_hat``.
+        rolling: include the rolling spring-dashpot-slider.
+        twisting: include the twisting spring-dashpot-slider.
+        clip_attractive: clip the normal force at zero when the dashpot would
+            make it attractive near separation. Off by default, so a binary
+            collision returns exactly ``e_n`` (physics.md Sect. 2).
+    """
+
+    friction: Literal["cundall", "reset"] = eqx.field(default="cundall", static=True)
+    rolling: bool = eqx.field(default=False, static=True)
+    twisting: bool = eqx.field(default=False, static=True)
+    clip_attractive: bool = eqx.field(default=False, static=True)
+
+    def __check_init__(self):
+        if self.friction not in ("cundall", "reset"):
+            raise ValueError(
+                f"ContactModel: unknown friction rule {self.friction!r}; "
+                "choose 'cundall' (Cundall-Strack rescaling) or 'reset' (pkdgrav)."
+            )
+
+
+class ContactHistory(NamedTuple):
+    """State carried with a contact from step to step.
+
+    slip: ``(3, ...)`` tangential spring displacement S [m].
+    roll: ``(3, ...)`` accumulated rolling angle theta_r [rad].
+    twist: ``(...)`` accumulated twisting angle phi [rad].
+    """
+
+    slip: Array
+    roll: Array
+    twist: Array
+
+    @staticmethod
+    def zeros(shape, dtype) -> ContactHistory:
+        return ContactHistory(
+            jnp.zeros((3,) + tuple(shape), dtype),
+            jnp.zeros((3,) + tuple(shape), dtype),
+            jnp.zeros(tuple(shape), dtype),
+        )
+
+
+class ContactGeometry(NamedTuple):
+    """Kinematics of a contact as seen from p (all broadcast together).
+
+    n_hat: ``(3, ...)`` unit normal from p to n.
+    overlap: ``(...)`` x = s_p + s_n - d [m]; the contact exists while x > 0.
+    u: ``(3, ...)`` velocity of n's surface relative to p's at the contact point.
+    w_rel: ``(3, ...)`` spin difference w_n - w_p [rad/s].
+    w_mean: ``(3, ...)`` mean spin of the pair, rotates the history about n_hat.
+    arm_coef: ``(...)`` (l_p - l_n) / (2 l_p l_n) [1/m], unequal-lever-arm term
+        of the rolling rate (-1 / (2 l_p) for a wall).
+    r_eff: ``(...)`` R* = s_p s_n / (s_p + s_n) [m] (s_p for a wall).
+    mass: ``(...)`` reduced mass of the pair [kg] (the particle's for a wall).
+    """
+
+    n_hat: Array
+    overlap: Array
+    u: Array
+    w_rel: Array
+    w_mean: Array
+    arm_coef: Array
+    r_eff: Array
+    mass: Array
+
+
+def _carry(vec, n_hat, angle):
+    """Carry a tangent-plane history vector into the current contact frame.
+
+    Projects onto the new tangent plane keeping the length (a rotation with
+    the change of n_hat for small changes), then rotates about n_hat by the
+    pair's mean spin over the step.
+    """
+    length = V.safe_norm(vec)
+    projected = V.project_tangent(vec, n_hat)
+    projected = projected * V.safe_div(length, V.safe_norm(projected))
+    return V.rotate_about(projected, n_hat, angle)
+
+
+def _slider(state, stiffness, damping, cap):
+    """Spring-dashpot-slider: cap ``stiffness * state + damping`` at ``cap``.
+
+    Returns the (capped) generalised force and the spring state; where the cap
+    is hit, the spring is rescaled so that spring + damper equals the cap
+    (Cundall-Strack truncation); elsewhere it is returned unchanged.
+    """
+    trial = stiffness * state + damping
+    size = V.safe_norm(trial)
+    over = size > cap
+    value = jnp.where(over, trial * V.safe_div(cap, size), trial)
+    state = jnp.where(over, V.safe_div(value - damping, stiffness), state)
+    return value, state
+
+
+def contact_law(
+    model: ContactModel,
+    mat: Material,
+    dt,
+    geom: ContactGeometry,
+    hist: ContactHistory,
+) -> tuple[Array, Array, Array, ContactHistory]:
+    """Force, tangential force and moment on p, and the updated history.
+
+    Returns:
+        force: ``(3, ...)`` total contact force on p (normal + tangential) [N].
+        f_t: ``(3, ...)`` its tangential part, whose torque on each body is
+            taken at the contact point by the caller [N].
+        moment: ``(3, ...)`` rolling + twisting moment on p [N m]
+            (n receives ``-moment``).
+        hist: updated :class:`ContactHistory` (zero where not in contact).
+    """
+    n_hat, x = geom.n_hat, geom.overlap
+    touching = x > 0
+    u_dot_n = V.dot(geom.u, n_hat)
+    u_t = geom.u - u_dot_n * n_hat
+
+    # Normal spring-dashpot; C_n from e_n and the pair's reduced mass.
+    c_n = damping_factor(mat.e_n) * jnp.sqrt(mat.k_n * geom.mass)
+    f_n_mag = mat.k_n * x - c_n * u_dot_n  # > 0 is repulsive (along -n_hat on p)
+    if model.clip_attractive:
+        f_n_mag = jnp.maximum(f_n_mag, 0.0)
+    f_n = -f_n_mag * n_hat
+    f_n_abs = jnp.abs(f_n_mag)
+
+    # Tangential spring with history, carried with the contact.
+    spin_angle = dt * V.dot(geom.w_mean, n_hat)
+    slip = _carry(hist.slip, n_hat, spin_angle)
+    slip = V.project_tangent(slip + u_t * dt, n_hat)
+    c_t = damping_factor(mat.e_t) * jnp.sqrt(mat.k_t * geom.mass)
+    cap = mat.mu_s * f_n_abs
+    if model.friction == "cundall":
+        f_t, slip = _slider(slip, mat.k_t, c_t * u_t, cap)
+    else:  # pkdgrav reset rule
+        trial = mat.k_t * slip + c_t * u_t
+        over = V.safe_norm(trial) > cap
+        u_t_abs = V.safe_norm(u_t)
+        t_hat = u_t * V.safe_div(1.0, u_t_abs)
+        sliding = jnp.minimum(cap, c_t * u_t_abs) * t_hat
+        f_t = jnp.where(over, sliding, trial)
+        slip = jnp.where(over, 0.0, slip)
+
+    moment = jnp.zeros_like(f_t)
+    roll, twist = hist.roll, hist.twist
+    br = mat.beta * geom.r_eff
+    if model.rolling:
+        w_rel_t = V.project_tangent(geom.w_rel, n_hat)
+        v_r = w_rel_t + geom.arm_coef * V.cross(n_hat, u_t)
+        roll = _carry(roll, n_hat, spin_angle)
+        roll = V.project_tangent(roll + v_r * dt, n_hat)
+        k_r = mat.k_n * br**2
+        c_r = c_n * br**2
+        m_r, roll = _slider(roll, k_r, c_r * v_r, mat.mu_r * br * f_n_abs)
+        moment = moment + m_r
+    if model.twisting:
+        w_tw = V.dot(geom.w_rel, n_hat)
+        twist = twist + w_tw * dt
+        k_q = 2.0 * mat.k_t * br**2
+        c_q = 2.0 * c_t * br**2
+        trial = k_q * twist + c_q * w_tw
+        cap_q = mat.mu_t * br * mat.mu_s * f_n_abs
+        m_q = jnp.clip(trial, -cap_q, cap_q)
+        twist = jnp.where(jnp.abs(trial) > cap_q, V.safe_div(m_q - c_q * w_tw, k_q), twist)
+        moment = moment + m_q * n_hat
+
+    zero = jnp.zeros_like
+    force = jnp.where(touching, f_n + f_t, zero(f_t))
+    f_t = jnp.where(touching, f_t, zero(f_t))
+    moment = jnp.where(touching, moment, zero(moment))
+    new_hist = ContactHistory(
+        jnp.where(touching, slip, zero(slip)),
+        jnp.where(touching, roll, zero(roll)),
+        jnp.where(touching, twist, zero(twist)),
+    )
+    return force, f_t, moment, new_hist

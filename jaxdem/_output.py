@@ -1,0 +1,89 @@
+"""An output folder: HDF5 snapshots, ParaView frames and a time-series index.
+
+Layout of ``DIR``::
+
+    snap_00001000.h5   full simulation state (resumable, see jaxdem.resume)
+    frame_00001000.vtp ParaView points with radius, velocity, spin, body id
+    particles.pvd      ParaView collection of all frames (open this one)
+
+A folder that already holds output is never overwritten silently: pass
+``overwrite=True`` or resume from it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from . import _io
+from ._checkpoint import load_simulation, save_simulation
+
+__all__ = ["Output", "resume"]
+
+
+class Output:
+    """Writes what a run produces into one folder (``writer=`` of :func:`jaxdem.run`).
+
+    Args:
+        directory: the output folder; created if needed.
+        overwrite: replace an existing jaxdem output folder.
+        vtk: also write ParaView frames.
+        attrs: extra metadata (JSON-serialisable) stored in every snapshot,
+            e.g. the scenario's settings.
+        resume: continue an existing folder (its files are kept).
+    """
+
+    def __init__(self, directory, *, overwrite=False, vtk=True, attrs=None, resume=False):
+        self.directory = Path(directory)
+        if resume:
+            if not self.directory.is_dir():
+                raise FileNotFoundError(f"cannot resume: {self.directory} does not exist.")
+        else:
+            _io.prepare_output_dir(self.directory, overwrite=overwrite)
+        self.vtk = vtk
+        self.attrs = dict(attrs or {})
+        self._frames = self._existing_frames() if resume else []
+
+    def _existing_frames(self):
+        frames = []
+        for f in sorted(self.directory.glob("frame_*.vtp")):
+            step = int(f.stem.split("_")[1])
+            snap = self.directory / f"snap_{step:08d}.h5"
+            time = float(_io.read_snapshot(snap)[1]["jaxdem"]["time"]) if snap.exists() else 0.0
+            frames.append((time, f.name))
+        return frames
+
+    def write(self, sim) -> Path:
+        """Write the snapshot (and frame) for the simulation's current step."""
+        st = sim.state
+        step = int(st.step_count)
+        if self.vtk:
+            name = f"frame_{step:08d}.vtp"
+            _io.write_vtp(
+                self.directory / name,
+                np.asarray(st.pos),
+                {
+                    "radius": np.asarray(st.radius),
+                    "velocity": np.asarray(st.vel),
+                    "spin": np.asarray(st.spin),
+                    "body": np.asarray(st.body),
+                    "mass": np.asarray(st.mass),
+                },
+            )
+            self._frames = [f for f in self._frames if f[1] != name]
+            self._frames.append((float(st.time), name))
+            _io.write_pvd(self.directory / "particles.pvd", self._frames)
+        # The snapshot goes last: it is what resume trusts.
+        return save_simulation(self.directory / f"snap_{step:08d}.h5", sim, self.attrs)
+
+    def latest(self):
+        return _io.latest_snapshot(self.directory)
+
+
+def resume(directory):
+    """``(sim, attrs)`` from the latest snapshot in ``directory``."""
+    snap = _io.latest_snapshot(directory)
+    if snap is None:
+        raise FileNotFoundError(f"no snapshot (snap_*.h5) in {directory}: nothing to resume from.")
+    return load_simulation(snap)

@@ -1,0 +1,278 @@
+"""Building a simulation from arrays, and the :class:`Simulation` bundle.
+
+``Simulation`` groups the three parts a step needs: the dynamic
+:class:`State`, the traced :class:`Params` and the static :class:`System`.
+It is itself an immutable pytree; :meth:`Simulation.run` returns a new one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._contact import ContactModel
+from ._integrate import accelerations, initial_history, step
+from ._material import Material
+from ._neighbors import NeighborConfig, build, resize
+from ._state import Diagnostics, State
+from ._system import Params, System
+from ._walls import Walls, no_walls
+
+__all__ = ["Simulation", "make_state"]
+
+
+def _vec3(name, value, n, dtype):
+    if value is None:
+        return np.zeros((n, 3), dtype)
+    arr = np.asarray(value, dtype)
+    if arr.shape != (n, 3):
+        raise ValueError(f"{name} must have shape ({n}, 3) like positions, got {arr.shape}.")
+    return arr
+
+
+def make_state(
+    positions,
+    radii,
+    *,
+    masses=None,
+    density=None,
+    velocities=None,
+    spins=None,
+    body_ids=None,
+    dtype=None,
+) -> State:
+    """A :class:`State` of free spheres, before any neighbour list is built.
+
+    Args:
+        positions: ``(N, 3)`` centres [m].
+        radii: ``(N,)`` or scalar radius [m].
+        masses: ``(N,)`` or scalar mass [kg]; or give ``density``.
+        density: material density [kg/m^3], ``m = 4/3 pi rho s^3``.
+        velocities, spins: ``(N, 3)``, default zero.
+        body_ids: ``(N,)`` int body ids (default: every sphere its own body).
+        dtype: float dtype (default: JAX's default float, float32 unless x64).
+    """
+    dtype = np.dtype(dtype or jnp.result_type(float))
+    pos = np.asarray(positions, dtype)
+    if pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] == 0:
+        raise ValueError(f"positions must have shape (N, 3) with N >= 1, got {pos.shape}.")
+    n = pos.shape[0]
+    if not np.all(np.isfinite(pos)):
+        raise ValueError("positions contain NaN or inf.")
+    radius = np.broadcast_to(np.asarray(radii, dtype), (n,)).copy()
+    if not np.all(radius > 0):
+        raise ValueError("every radius must be > 0.")
+    if (masses is None) == (density is None):
+        raise ValueError("give exactly one of masses= or density=.")
+    if masses is None:
+        mass = (4.0 / 3.0) * math.pi * float(density) * radius.astype(np.float64) ** 3
+    else:
+        mass = np.broadcast_to(np.asarray(masses, np.float64), (n,))
+    if not np.all(mass > 0):
+        raise ValueError("every mass must be > 0 (check masses= or density=).")
+    body = np.arange(n, dtype=np.int32) if body_ids is None else np.asarray(body_ids, np.int32)
+    zero3 = np.zeros((n, 3), dtype)
+    empty_nbrs = build(
+        jnp.asarray(pos[:1]),
+        jnp.asarray(radius[:1]),
+        jnp.asarray(body[:1]),
+        NeighborConfig(capacity=1, skin=0.0, cell_size=1.0, backend="brute"),
+    )
+    return State(
+        pos=jnp.asarray(pos),
+        vel=jnp.asarray(_vec3("velocities", velocities, n, dtype)),
+        spin=jnp.asarray(_vec3("spins", spins, n, dtype)),
+        acc=jnp.asarray(zero3),
+        ang_acc=jnp.asarray(zero3),
+        radius=jnp.asarray(radius),
+        mass=jnp.asarray(mass.astype(dtype)),
+        inertia=jnp.asarray((0.4 * mass * radius.astype(np.float64) ** 2).astype(dtype)),
+        body=jnp.asarray(body),
+        contact_mass=jnp.asarray(mass.astype(dtype)),
+        time=jnp.asarray(0.0, dtype),
+        step_count=jnp.asarray(0, jnp.int32),
+        nbrs=empty_nbrs,  # placeholder, replaced by Simulation.create
+        contacts=initial_history(n, 1, 0, dtype),
+        diagnostics=Diagnostics(
+            n_pair_contacts=jnp.asarray(0, jnp.int32),
+            n_wall_contacts=jnp.asarray(0, jnp.int32),
+            max_overlap=jnp.asarray(0.0, dtype),
+        ),
+    )
+
+
+class Simulation(eqx.Module):
+    """A state, its parameters and its static structure, advanced together.
+
+    Build one with :meth:`Simulation.create`; advance it with :meth:`run`
+    (a Python driver over compiled chunks) or :meth:`step` (one pure step).
+    """
+
+    state: State
+    params: Params
+    system: System
+
+    @classmethod
+    def create(
+        cls,
+        positions,
+        radii,
+        *,
+        material: Material,
+        masses=None,
+        density=None,
+        velocities=None,
+        spins=None,
+        walls: Walls | None = None,
+        gravity=(0.0, 0.0, 0.0),
+        dt: float,
+        skin: float | None = None,
+        periodic_box=None,
+        neighbor_backend: str = "cell",
+        capacity: int | None = None,
+        friction: str = "cundall",
+        rolling: bool | None = None,
+        twisting: bool | None = None,
+        clip_attractive: bool = False,
+        dtype=None,
+    ) -> Simulation:
+        """Build a simulation of free spheres from arrays (SI units).
+
+        ``skin`` defaults to 20% of the largest radius. ``rolling`` and
+        ``twisting`` default to on when ``material`` (or a wall material) has a
+        nonzero ``mu_r`` / ``mu_t``. ``capacity`` (neighbour slots per particle)
+        is sized automatically with headroom and grows when it overflows.
+        """
+        state = make_state(
+            positions,
+            radii,
+            masses=masses,
+            density=density,
+            velocities=velocities,
+            spins=spins,
+            dtype=dtype,
+        )
+        walls = no_walls(material) if walls is None else walls
+        dt = float(dt)
+        if not dt > 0:
+            raise ValueError(f"dt must be > 0, got {dt}.")
+
+        def uses(name):
+            vals = [np.asarray(getattr(material, name)), np.asarray(getattr(walls.material, name))]
+            return bool(any(np.any(v > 0) for v in vals))
+
+        model = ContactModel(
+            friction=friction,
+            rolling=uses("mu_r") if rolling is None else rolling,
+            twisting=uses("mu_t") if twisting is None else twisting,
+            clip_attractive=clip_attractive,
+        )
+        r_max = float(np.max(np.asarray(state.radius)))
+        skin = 0.2 * r_max if skin is None else float(skin)
+        if skin < 0:
+            raise ValueError(f"skin must be >= 0, got {skin}.")
+        box = None if periodic_box is None else tuple(float(b) for b in periodic_box)
+        n = state.n
+        cfg = NeighborConfig(
+            capacity=capacity or 8,
+            skin=skin,
+            cell_size=2.0 * r_max + skin,
+            cell_capacity=8,
+            table_size=1 << max(10, int(math.ceil(math.log2(2 * n)))),
+            periodic_box=box,
+            backend=neighbor_backend,
+        )
+        params = Params(material=material, walls=walls, gravity=gravity, dt=dt)
+        params = jax.tree.map(lambda x: jnp.asarray(x, state.pos.dtype), params)
+        sim = cls(state=state, params=params, system=System(neighbors=cfg, model=model))
+        return sim.rebuild_neighbors().initialized()
+
+    # -- neighbour allocation -------------------------------------------------
+    def rebuild_neighbors(self, *, headroom: float = 1.5) -> Simulation:
+        """Build the neighbour list now, growing capacities until nothing overflows.
+
+        Contact history is carried over (keyed by particle pair).
+        """
+        from ._neighbors import remap_history
+
+        cfg = self.system.neighbors
+        st = self.state
+        while True:
+            nbrs = _build_jit(st.pos, st.radius, st.body, cfg)
+            if not bool(nbrs.overflow):
+                break
+            cfg = grow(cfg, nbrs, headroom)
+        # Headroom, so that the step rarely needs to reallocate (a recompile).
+        want = max(cfg.capacity, int(math.ceil(int(nbrs.max_count) * headroom)) + 2)
+        if want != cfg.capacity:
+            cfg = dataclasses.replace(cfg, capacity=want)
+            nbrs = _build_jit(st.pos, st.radius, st.body, cfg)
+        nbrs = eqx.tree_at(lambda s: s.n_builds, nbrs, st.nbrs.n_builds + 1)
+        pairs = remap_history(st.nbrs.idx, nbrs.idx, st.contacts.pairs)
+        n_walls = self.params.walls.count
+        walls_hist = st.contacts.walls
+        if walls_hist.twist.shape[0] != n_walls:
+            walls_hist = initial_history(st.n, 1, n_walls, st.pos.dtype).walls
+        contacts = type(st.contacts)(pairs=pairs, walls=walls_hist)
+        state = dataclasses.replace(st, nbrs=nbrs, contacts=contacts)
+        system = dataclasses.replace(self.system, neighbors=cfg)
+        return dataclasses.replace(self, state=state, system=system)
+
+    def initialized(self) -> Simulation:
+        """Accelerations at the current positions (the history is not advanced)."""
+        s = self.state
+        acc, ang_acc, _, diag = _accel_jit(s, self.params, self.system)
+        return dataclasses.replace(
+            self, state=dataclasses.replace(s, acc=acc, ang_acc=ang_acc, diagnostics=diag)
+        )
+
+    def step(self) -> Simulation:
+        """One pure time step (jit-compiled)."""
+        return dataclasses.replace(self, state=_step_jit(self.state, self.params, self.system))
+
+    def run(self, n_steps: int, **kwargs) -> Simulation:
+        """Advance ``n_steps`` steps; see :func:`jaxdem.run` for the options."""
+        from ._runner import run
+
+        return run(self, n_steps, **kwargs)
+
+    def __repr__(self) -> str:
+        cfg = self.system.neighbors
+        return (
+            f"Simulation({self.state!r}, dt={float(self.params.dt):.3g} s, "
+            f"walls={self.params.walls.count}, backend={cfg.backend!r}, "
+            f"friction={self.system.model.friction!r}, rolling={self.system.model.rolling}, "
+            f"twisting={self.system.model.twisting})"
+        )
+
+
+def grow(cfg: NeighborConfig, nbrs, headroom: float = 1.5) -> NeighborConfig:
+    """A config whose capacities fit the counts seen in ``nbrs`` with headroom."""
+    capacity = max(cfg.capacity, int(math.ceil(int(nbrs.max_count) * headroom)) + 2)
+    cell_capacity = cfg.cell_capacity
+    if int(nbrs.max_occupancy) > cfg.cell_capacity:
+        cell_capacity = int(math.ceil(int(nbrs.max_occupancy) * headroom)) + 1
+    if capacity == cfg.capacity and cell_capacity == cfg.cell_capacity:
+        capacity = 2 * cfg.capacity  # counts were clipped by a cell overflow
+    return dataclasses.replace(cfg, capacity=capacity, cell_capacity=cell_capacity)
+
+
+def resize_state(state: State, cfg: NeighborConfig) -> State:
+    """Grow the state's slot axis to ``cfg.capacity`` (history kept)."""
+    nbrs, pairs = resize(state.nbrs, state.contacts.pairs, cfg.capacity)
+    contacts = type(state.contacts)(pairs=pairs, walls=state.contacts.walls)
+    return dataclasses.replace(state, nbrs=nbrs, contacts=contacts)
+
+
+_build_jit = jax.jit(build, static_argnums=3)
+_step_jit = jax.jit(step)
+
+
+@jax.jit
+def _accel_jit(state, params, system):
+    return accelerations(state, params, system, state.vel, state.spin, state.time)

@@ -1,0 +1,116 @@
+"""The simulation state: an immutable pytree of everything that changes.
+
+Per-particle arrays have the particle axis first and are given in the order
+the user created the particles (the step never reorders them).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from ._contact import ContactHistory
+from ._neighbors import NeighborList
+
+__all__ = ["State", "Contacts", "Diagnostics"]
+
+
+class Contacts(eqx.Module):
+    """Contact history of particle pairs and of particle-wall contacts.
+
+    pairs: history per neighbour slot, leaves ``(3, K, N)`` / ``(K, N)``; the
+        history of pair (i, j) is stored identically in the slots of i and j.
+    walls: history per (wall, particle), leaves ``(3, W, N)`` / ``(W, N)``.
+    """
+
+    pairs: ContactHistory
+    walls: ContactHistory
+
+
+class Diagnostics(eqx.Module):
+    """Cheap by-products of the step, read by the driver between chunks.
+
+    n_pair_contacts: touching particle pairs at the last step (each once).
+    n_wall_contacts: touching particle-wall contacts at the last step.
+    max_overlap: largest overlap / smaller radius since the driver reset it.
+    """
+
+    n_pair_contacts: Array
+    n_wall_contacts: Array
+    max_overlap: Array
+
+
+class State(eqx.Module):
+    """Dynamic state of a DEM system (SI units).
+
+    Attributes:
+        pos: ``(N, 3)`` particle centres [m].
+        vel: ``(N, 3)`` velocities [m/s] (at the full step).
+        spin: ``(N, 3)`` angular velocities [rad/s].
+        acc: ``(N, 3)`` accelerations from the last force evaluation [m/s^2].
+        ang_acc: ``(N, 3)`` angular accelerations from the last evaluation.
+        radius: ``(N,)`` sphere radii [m].
+        mass: ``(N,)`` sphere masses [kg].
+        inertia: ``(N,)`` moments of inertia ``2/5 m s^2`` [kg m^2].
+        body: ``(N,)`` int32 body id (a free sphere is a body of one).
+        contact_mass: ``(N,)`` mass used in the pair's reduced mass for the
+            dashpot [kg] (the sphere's own mass for free spheres).
+        time: simulated time [s].
+        step_count: int32 steps taken.
+        nbrs: neighbour list (slots, skin reference, overflow flag, counters).
+        contacts: contact history (:class:`Contacts`).
+        diagnostics: counters from the last force evaluation (contacts,
+            largest overlap since the driver last reset it).
+    """
+
+    pos: Array
+    vel: Array
+    spin: Array
+    acc: Array
+    ang_acc: Array
+    radius: Array
+    mass: Array
+    inertia: Array
+    body: Array
+    contact_mass: Array
+    time: Array
+    step_count: Array
+    nbrs: NeighborList
+    contacts: Contacts
+    diagnostics: Diagnostics
+
+    @property
+    def n(self) -> int:
+        return self.pos.shape[-2]
+
+    def kinetic_energy(self) -> Array:
+        """Translational + rotational kinetic energy [J]."""
+        trans = 0.5 * jnp.sum(self.mass * jnp.sum(self.vel**2, axis=-1), axis=-1)
+        rot = 0.5 * jnp.sum(self.inertia * jnp.sum(self.spin**2, axis=-1), axis=-1)
+        return trans + rot
+
+    def momentum(self) -> Array:
+        """Total linear momentum ``(3,)`` [kg m/s]."""
+        return jnp.sum(self.mass[..., None] * self.vel, axis=-2)
+
+    def angular_momentum(self, origin=(0.0, 0.0, 0.0)) -> Array:
+        """Total angular momentum about ``origin`` (orbital + spin) [kg m^2/s]."""
+        r = self.pos - jnp.asarray(origin, self.pos.dtype)
+        orbital = jnp.cross(r, self.mass[..., None] * self.vel)
+        return jnp.sum(orbital + self.inertia[..., None] * self.spin, axis=-2)
+
+    def __repr__(self) -> str:  # readable summary (REBOUND-style)
+        try:
+            n = self.n
+            t = float(np.asarray(self.time))
+            return (
+                f"State(N={n}, t={t:.6g} s, steps={int(self.step_count)}, "
+                f"KE={float(self.kinetic_energy()):.4g} J, "
+                f"contacts={int(self.diagnostics.n_pair_contacts)}+"
+                f"{int(self.diagnostics.n_wall_contacts)} wall, "
+                f"neighbour slots={self.nbrs.idx.shape[0]}, builds={int(self.nbrs.n_builds)})"
+            )
+        except (TypeError, ValueError):  # traced or batched
+            return f"State(pos={getattr(self.pos, 'shape', None)})"

@@ -1,0 +1,51 @@
+"""Static structure (:class:`System`) and traced parameters (:class:`Params`).
+
+``System`` holds only Python values (counts, capacities, model choices): it
+is resolved at trace time and changing it recompiles. ``Params`` holds only
+arrays: every number in it can be differentiated, vmapped and calibrated.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jax import Array
+
+from ._contact import ContactModel
+from ._material import Material
+from ._neighbors import NeighborConfig
+from ._walls import Walls, no_walls
+
+__all__ = ["System", "Params"]
+
+
+def _as_float(x):
+    return jnp.asarray(x, dtype=jnp.result_type(float))
+
+
+class System(eqx.Module):
+    """Static structure of a simulation.
+
+    Attributes:
+        neighbors: :class:`NeighborConfig` (capacity, skin, backend, box).
+        model: :class:`ContactModel` (friction rule, rolling, twisting).
+    """
+
+    neighbors: NeighborConfig
+    model: ContactModel = ContactModel()
+
+
+class Params(eqx.Module):
+    """Traced physical parameters of a simulation.
+
+    Attributes:
+        material: particle-particle :class:`Material` (scalar leaves).
+        walls: :class:`Walls` with their own materials.
+        gravity: ``(3,)`` uniform gravitational acceleration [m/s^2].
+        dt: time step [s].
+    """
+
+    material: Material
+    walls: Walls = eqx.field(default_factory=no_walls)
+    gravity: Array = eqx.field(default=(0.0, 0.0, 0.0), converter=_as_float)
+    dt: Array = eqx.field(default=1e-5, converter=_as_float)
