@@ -3,28 +3,92 @@
 Soft-sphere DEM (spring-dashpot normal force, tangential spring with static
 friction, rolling and twisting resistance), walls and uniform gravity; the
 whole step is one pure, jit-compiled function.
+
+Names are re-exported lazily (PEP 562), so ``import jaxdem`` and the
+``jaxdem`` command answer fast; JAX is imported on first use of a name.
 """
 
-from ._contact import ContactHistory as ContactHistory
-from ._contact import ContactModel as ContactModel
-from ._errors import JaxdemWarning as JaxdemWarning
-from ._errors import OverlapError as OverlapError
-from ._errors import OverlapWarning as OverlapWarning
-from ._errors import SimulationError as SimulationError
-from ._integrate import step as step
-from ._material import Material as Material
-from ._material import contact_duration as contact_duration
-from ._material import damping_coefficient as damping_coefficient
-from ._neighbors import NeighborConfig as NeighborConfig
-from ._neighbors import NeighborList as NeighborList
-from ._simulation import Simulation as Simulation
-from ._simulation import make_state as make_state
-from ._state import State as State
-from ._system import Params as Params
-from ._system import System as System
-from ._walls import Walls as Walls
-from ._walls import box as box
-from ._walls import no_walls as no_walls
-from ._walls import plane as plane
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
 
 __version__ = "0.1.0"
+
+_EXPORTS = {
+    # model
+    "Material": "_material",
+    "damping_coefficient": "_material",
+    "contact_duration": "_material",
+    "ContactModel": "_contact",
+    "ContactHistory": "_contact",
+    "Walls": "_walls",
+    "plane": "_walls",
+    "box": "_walls",
+    "no_walls": "_walls",
+    # structure, state, step
+    "NeighborConfig": "_neighbors",
+    "NeighborList": "_neighbors",
+    "System": "_system",
+    "Params": "_system",
+    "State": "_state",
+    "step": "_integrate",
+    "Simulation": "_simulation",
+    "make_state": "_simulation",
+    "run": "_runner",
+    "advance": "_runner",
+    # parameters
+    "suggest_parameters": "_demparams",
+    "check_parameters": "_demparams",
+    "ParameterSuggestion": "_demparams",
+    "ParameterCheck": "_demparams",
+    # output
+    "Output": "_output",
+    "resume": "_output",
+    "save_simulation": "_checkpoint",
+    "load_simulation": "_checkpoint",
+    "run_scenario": "_scenarios._driver",
+    # errors
+    "JaxdemWarning": "_errors",
+    "OverlapWarning": "_errors",
+    "OverlapError": "_errors",
+    "SimulationError": "_errors",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    try:
+        module = _EXPORTS[name]
+    except KeyError:
+        raise AttributeError(f"module 'jaxdem' has no attribute {name!r}") from None
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(list(globals()) + __all__)
+
+
+if TYPE_CHECKING:  # for type checkers and IDEs
+    from ._checkpoint import load_simulation, save_simulation
+    from ._contact import ContactHistory, ContactModel
+    from ._demparams import (
+        ParameterCheck,
+        ParameterSuggestion,
+        check_parameters,
+        suggest_parameters,
+    )
+    from ._errors import JaxdemWarning, OverlapError, OverlapWarning, SimulationError
+    from ._integrate import step
+    from ._material import Material, contact_duration, damping_coefficient
+    from ._neighbors import NeighborConfig, NeighborList
+    from ._output import Output, resume
+    from ._runner import advance, run
+    from ._scenarios._driver import run_scenario
+    from ._simulation import Simulation, make_state
+    from ._state import State
+    from ._system import Params, System
+    from ._walls import Walls, box, no_walls, plane

@@ -1,0 +1,97 @@
+"""The ``jaxdem`` command line: ``jaxdem run SCENARIO [options]``.
+
+Kept import-light: jax is only imported once a run starts, so ``--help``
+answers at once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from ._scenarios import get_scenario, scenario_names
+
+
+def enable_compilation_cache() -> None:
+    """Use JAX's persistent compilation cache (``$JAXDEM_CACHE`` or ~/.cache/jaxdem)."""
+    import jax
+
+    path = os.environ.get("JAXDEM_CACHE", os.path.expanduser("~/.cache/jaxdem/jax"))
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="jaxdem", description="jaxdem: differentiable discrete element method in JAX."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run a scenario into an output folder")
+    scen = run.add_subparsers(dest="scenario", required=True, metavar="SCENARIO")
+    for name in scenario_names():
+        scenario = get_scenario(name)
+        p = scen.add_parser(name, help=scenario.description, description=scenario.description)
+        p.add_argument("--out", default=None, help=f"output folder (default: out-{name})")
+        p.add_argument("--resume", metavar="DIR", default=None, help="continue the run in DIR")
+        p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+        p.add_argument("--save-every", type=int, default=None, help="steps between snapshots")
+        p.add_argument("--no-vtk", action="store_true", help="skip ParaView frames")
+        p.add_argument("--no-progress", action="store_true", help="no progress bar")
+        p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+        scenario.add_arguments(p)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    if args.command != "run":
+        return 2
+    settings = {
+        k: v
+        for k, v in vars(args).items()
+        if k
+        not in {
+            "command",
+            "scenario",
+            "out",
+            "resume",
+            "overwrite",
+            "save_every",
+            "no_vtk",
+            "no_progress",
+        }
+    }
+    if args.resume is not None and args.out is not None:
+        print("jaxdem: give either --out or --resume, not both.", file=sys.stderr)
+        return 2
+    import jax
+
+    if args.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    enable_compilation_cache()
+    from ._scenarios._driver import run_scenario
+
+    if args.resume is not None:  # only --steps may change on resume
+        settings = {"steps": settings.get("steps")}
+    try:
+        summary = run_scenario(
+            args.scenario,
+            args.out,
+            resume=args.resume,
+            overwrite=args.overwrite,
+            progress=not args.no_progress,
+            save_every=args.save_every,
+            vtk=not args.no_vtk,
+            **settings,
+        )
+    except (FileExistsError, FileNotFoundError, ValueError) as err:
+        print(f"jaxdem: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,50 @@
+"""The scenario interface and its registry of string aliases."""
+
+from __future__ import annotations
+
+import abc
+import argparse
+import importlib
+
+__all__ = ["Scenario", "get_scenario", "scenario_names"]
+
+_REGISTRY = {"box-fill": "jaxdem._scenarios.box_fill:BoxFill"}
+
+
+class Scenario(abc.ABC):
+    """A named set-up: builds a simulation, runs it, reports and plots its result."""
+
+    name: str
+    description: str
+
+    @staticmethod
+    @abc.abstractmethod
+    def add_arguments(parser: argparse.ArgumentParser) -> None:
+        """Options of this scenario for ``jaxdem run NAME``."""
+
+    @abc.abstractmethod
+    def build(self, settings: dict):
+        """The initial :class:`jaxdem.Simulation` for the settings."""
+
+    @abc.abstractmethod
+    def summarize(self, sim, settings: dict) -> dict:
+        """Headline numbers of the (final) state."""
+
+    @abc.abstractmethod
+    def plot(self, series: list[dict], path, settings: dict) -> None:
+        """PNG of the headline quantity over the saved snapshots."""
+
+
+def scenario_names() -> list[str]:
+    return sorted(_REGISTRY)
+
+
+def get_scenario(name: str) -> Scenario:
+    try:
+        target = _REGISTRY[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown scenario {name!r}; available: {', '.join(scenario_names())}."
+        ) from None
+    module, cls = target.split(":")
+    return getattr(importlib.import_module(module), cls)()

@@ -1,0 +1,117 @@
+"""Running a scenario into an output folder, and resuming it."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .. import _io
+from ._base import get_scenario
+
+__all__ = ["run_scenario"]
+
+
+def _series(directory: Path, scenario, settings) -> list[dict]:
+    from .._checkpoint import load_simulation
+
+    return [
+        scenario.summarize(load_simulation(p)[0], settings) for p in _io.list_snapshots(directory)
+    ]
+
+
+def run_scenario(
+    name: str,
+    out=None,
+    *,
+    resume=None,
+    overwrite: bool = False,
+    progress: bool = True,
+    save_every: int | None = None,
+    vtk: bool = True,
+    **settings,
+) -> dict:
+    """Run scenario ``name`` into folder ``out`` (or continue ``resume``); return its summary.
+
+    The folder receives HDF5 snapshots (resumable), ParaView frames, a PNG of
+    the headline quantity and ``summary.json``. A resumed run continues from
+    the latest snapshot with the settings stored in it (``steps`` may be
+    raised) and reproduces the uninterrupted run bit for bit.
+    """
+    from .._checkpoint import load_simulation
+    from .._output import Output
+
+    scenario = get_scenario(name)
+    if resume is not None:
+        directory = Path(resume)
+        snap = _io.latest_snapshot(directory)
+        if snap is None:
+            raise FileNotFoundError(
+                f"--resume {directory}: no snapshot (snap_*.h5) to resume from."
+            )
+        sim, attrs = load_simulation(snap)
+        stored = attrs.get("scenario", {})
+        if stored.get("name") != name:
+            raise ValueError(
+                f"--resume {directory}: it holds scenario {stored.get('name')!r}, not {name!r}."
+            )
+        new_steps = settings.get("steps")
+        settings = dict(stored["settings"])
+        if new_steps is not None:
+            settings["steps"] = int(new_steps)
+        save_every = stored["save_every"]
+        writer = Output(directory, resume=True, vtk=vtk, attrs=attrs_of(name, settings, save_every))
+    else:
+        directory = Path(out if out is not None else f"out-{name}")
+        _io.prepare_output_dir(directory, overwrite=overwrite)  # fail before any work
+        sim = scenario.build(settings)
+        total = settings["steps"]
+        save_every = save_every or max(total // 10, 1)
+        save_every = min(save_every, total) if total else 1
+        writer = Output(
+            directory, overwrite=True, vtk=vtk, attrs=attrs_of(name, settings, save_every)
+        )
+        writer.write(sim)
+    remaining = settings["steps"] - int(sim.state.step_count)
+    t0 = time.perf_counter()
+    if remaining > 0:
+        # Chunks end on multiples of save_every, so a resumed run takes the same chunks.
+        first = save_every - int(sim.state.step_count) % save_every
+        first = min(first, remaining)
+        if first != save_every:
+            sim = sim.run(first, chunk=first, writer=writer, progress=progress)
+            remaining -= first
+        if remaining > 0:
+            sim = sim.run(remaining, save_every=save_every, writer=writer, progress=progress)
+        if int(sim.state.step_count) % save_every:
+            writer.write(sim)
+    wall = time.perf_counter() - t0
+    series = _series(directory, scenario, settings)
+    scenario.plot(series, directory / f"{name}.png", settings)
+    summary = scenario.summarize(sim, settings)
+    summary.update(
+        scenario=name,
+        output=str(directory),
+        wall_s=round(wall, 3),
+        steps_run=int(max(remaining, 0)),
+        dt=settings["dt"],
+    )
+    n_done = summary["steps"]
+    if remaining > 0 and n_done:
+        summary["us_per_particle_step"] = 1e6 * wall / max(settings["steps"], 1) / sim.state.n
+    _io._atomic_write_bytes(
+        directory / "summary.json", json.dumps(summary, indent=2, default=_json).encode()
+    )
+    return summary
+
+
+def attrs_of(name, settings, save_every):
+    return {"scenario": {"name": name, "settings": settings, "save_every": save_every}}
+
+
+def _json(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    return str(x)
