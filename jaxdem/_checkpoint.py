@@ -16,10 +16,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _io
+from . import _neighbors as nb
 from ._contact import ContactModel
 from ._integrate import initial_history
 from ._material import Material
-from ._neighbors import NeighborConfig, NeighborList
+from ._neighbors import NeighborConfig
 from ._simulation import Simulation, make_state
 from ._system import Params, System
 from ._walls import Walls
@@ -36,6 +37,8 @@ def _name(path) -> str:
             out.append(key.name)
         elif isinstance(key, jax.tree_util.SequenceKey):
             out.append(str(key.idx))
+        elif isinstance(key, jax.tree_util.FlattenedIndexKey):
+            out.append("xyz"[key.key] if len(path) and key.key < 3 else str(key.key))
         elif isinstance(key, jax.tree_util.DictKey):
             out.append(str(key.key))
         else:
@@ -77,16 +80,10 @@ def save_simulation(path, sim: Simulation, attrs: dict | None = None) -> Path:
 
 def _template(n: int, n_walls: int, system: System, dtype) -> Simulation:
     state = make_state(np.arange(3 * n).reshape(n, 3), 1.0, masses=1.0, dtype=dtype)
-    k = system.neighbors.capacity
-    nbrs = NeighborList(
-        idx=jnp.zeros((k, n), jnp.int32),
-        ref_pos=state.pos,
-        overflow=jnp.asarray(False),
-        n_builds=jnp.asarray(0, jnp.int32),
-        max_count=jnp.asarray(0, jnp.int32),
-        max_occupancy=jnp.asarray(0, jnp.int32),
+    cfg = system.neighbors
+    state = dataclasses.replace(
+        state, nbrs=nb.empty(n, cfg, n_walls, dtype), contacts=initial_history(cfg, dtype)
     )
-    state = dataclasses.replace(state, nbrs=nbrs, contacts=initial_history(n, k, n_walls, dtype))
     w = n_walls
     ones = np.ones((w,))
     walls = Walls(

@@ -1,7 +1,7 @@
 """The soft-sphere contact law, written for one contact (physics.md Sect. 2).
 
-All functions broadcast over any number of trailing contact axes; vectors are
-component-first, shape ``(3, ...)``. The law is evaluated from the side of
+All functions broadcast over any contact axes; vectors are :class:`V3`
+(three separate component arrays, see ``_vec.py``). The law is evaluated from the side of
 particle ``p`` with ``n_hat`` pointing from ``p`` to its neighbour ``n``
 (another particle, or a wall treated as a neighbour of infinite mass and
 radius). It returns the force and moment *on p*; the neighbour receives
@@ -22,6 +22,7 @@ from jax import Array
 
 from . import _vec as V
 from ._material import Material, damping_factor
+from ._vec import V3
 
 __all__ = ["ContactModel", "ContactHistory", "ContactGeometry", "contact_law"]
 
@@ -58,73 +59,73 @@ class ContactModel(eqx.Module):
 class ContactHistory(NamedTuple):
     """State carried with a contact from step to step.
 
-    slip: ``(3, ...)`` tangential spring displacement S [m].
-    roll: ``(3, ...)`` accumulated rolling angle theta_r [rad].
-    twist: ``(...)`` accumulated twisting angle phi [rad].
+    slip: :class:`V3` tangential spring displacement S [m].
+    roll: :class:`V3` accumulated rolling angle theta_r [rad].
+    twist: accumulated twisting angle phi [rad].
     """
 
-    slip: Array
-    roll: Array
+    slip: V3
+    roll: V3
     twist: Array
 
     @staticmethod
     def zeros(shape, dtype) -> ContactHistory:
+        shape = tuple(shape)
         return ContactHistory(
-            jnp.zeros((3,) + tuple(shape), dtype),
-            jnp.zeros((3,) + tuple(shape), dtype),
-            jnp.zeros(tuple(shape), dtype),
+            V3.zeros(shape, dtype), V3.zeros(shape, dtype), jnp.zeros(shape, dtype)
         )
 
 
 class ContactGeometry(NamedTuple):
     """Kinematics of a contact as seen from p (all broadcast together).
 
-    n_hat: ``(3, ...)`` unit normal from p to n.
-    overlap: ``(...)`` x = s_p + s_n - d [m]; the contact exists while x > 0.
-    u: ``(3, ...)`` velocity of n's surface relative to p's at the contact point.
-    w_rel: ``(3, ...)`` spin difference w_n - w_p [rad/s].
-    w_mean: ``(3, ...)`` mean spin of the pair, rotates the history about n_hat.
-    arm_coef: ``(...)`` (l_p - l_n) / (2 l_p l_n) [1/m], unequal-lever-arm term
-        of the rolling rate (-1 / (2 l_p) for a wall).
-    r_eff: ``(...)`` R* = s_p s_n / (s_p + s_n) [m] (s_p for a wall).
-    mass: ``(...)`` reduced mass of the pair [kg] (the particle's for a wall).
+    n_hat: :class:`V3` unit normal from p to n.
+    overlap: x = s_p + s_n - d [m]; the contact exists while x > 0.
+    u: :class:`V3` velocity of n's surface relative to p's at the contact point.
+    w_rel: :class:`V3` spin difference w_n - w_p [rad/s].
+    w_mean: :class:`V3` mean spin of the pair, rotates the history about n_hat.
+    arm_coef: (l_p - l_n) / (2 l_p l_n) [1/m], unequal-lever-arm term of the
+        rolling rate (-1 / (2 l_p) for a wall).
+    r_eff: R* = s_p s_n / (s_p + s_n) [m] (s_p for a wall).
+    mass: reduced mass of the pair [kg] (the particle's for a wall).
     """
 
-    n_hat: Array
+    n_hat: V3
     overlap: Array
-    u: Array
-    w_rel: Array
-    w_mean: Array
+    u: V3
+    w_rel: V3
+    w_mean: V3
     arm_coef: Array
     r_eff: Array
     mass: Array
 
 
-def _carry(vec, n_hat, angle):
+def _carry(vec: V3, n_hat: V3, angle) -> V3:
     """Carry a tangent-plane history vector into the current contact frame.
 
-    Projects onto the new tangent plane keeping the length (a rotation with
-    the change of n_hat for small changes), then rotates about n_hat by the
-    pair's mean spin over the step.
+    Projects onto the new tangent plane and rotates about n_hat by the pair's
+    mean spin over the step (``angle``, to first order: it is ~dt w), then
+    restores the original length, so the carry is a rotation.
     """
-    length = V.safe_norm(vec)
+    length_sq = V.norm_sq(vec)
     projected = V.project_tangent(vec, n_hat)
-    projected = projected * V.safe_div(length, V.safe_norm(projected))
-    return V.rotate_about(projected, n_hat, angle)
+    turned = projected + V.cross(n_hat, projected) * angle
+    scale = jnp.sqrt(V.safe_div(length_sq, V.norm_sq(turned)))
+    return turned * scale
 
 
-def _slider(state, stiffness, damping, cap):
+def _slider(state: V3, stiffness, damping: V3, cap):
     """Spring-dashpot-slider: cap ``stiffness * state + damping`` at ``cap``.
 
     Returns the (capped) generalised force and the spring state; where the cap
     is hit, the spring is rescaled so that spring + damper equals the cap
     (Cundall-Strack truncation); elsewhere it is returned unchanged.
     """
-    trial = stiffness * state + damping
+    trial = state * stiffness + damping
     size = V.safe_norm(trial)
     over = size > cap
-    value = jnp.where(over, trial * V.safe_div(cap, size), trial)
-    state = jnp.where(over, V.safe_div(value - damping, stiffness), state)
+    value = V.where(over, trial * V.safe_div(cap, size), trial)
+    state = V.where(over, (value - damping) * V.safe_div(1.0, stiffness), state)
     return value, state
 
 
@@ -134,58 +135,54 @@ def contact_law(
     dt,
     geom: ContactGeometry,
     hist: ContactHistory,
-) -> tuple[Array, Array, Array, ContactHistory]:
+) -> tuple[V3, V3, V3, ContactHistory]:
     """Force, tangential force and moment on p, and the updated history.
 
-    Returns:
-        force: ``(3, ...)`` total contact force on p (normal + tangential) [N].
-        f_t: ``(3, ...)`` its tangential part, whose torque on each body is
-            taken at the contact point by the caller [N].
-        moment: ``(3, ...)`` rolling + twisting moment on p [N m]
-            (n receives ``-moment``).
+    Returns (vectors as :class:`V3`):
+        force: total contact force on p (normal + tangential) [N].
+        f_t: its tangential part, whose torque on each body is taken at the
+            contact point by the caller [N].
+        moment: rolling + twisting moment on p [N m] (n receives ``-moment``).
         hist: updated :class:`ContactHistory` (zero where not in contact).
     """
     n_hat, x = geom.n_hat, geom.overlap
     touching = x > 0
     u_dot_n = V.dot(geom.u, n_hat)
-    u_t = geom.u - u_dot_n * n_hat
+    u_t = geom.u - n_hat * u_dot_n
 
     # Normal spring-dashpot; C_n from e_n and the pair's reduced mass.
-    c_n = damping_factor(mat.e_n) * jnp.sqrt(mat.k_n * geom.mass)
+    sqrt_km = jnp.sqrt(mat.k_n * geom.mass)
+    c_n = damping_factor(mat.e_n) * sqrt_km
     f_n_mag = mat.k_n * x - c_n * u_dot_n  # > 0 is repulsive (along -n_hat on p)
     if model.clip_attractive:
         f_n_mag = jnp.maximum(f_n_mag, 0.0)
-    f_n = -f_n_mag * n_hat
+    f_n = n_hat * (-f_n_mag)
     f_n_abs = jnp.abs(f_n_mag)
 
     # Tangential spring with history, carried with the contact.
     spin_angle = dt * V.dot(geom.w_mean, n_hat)
-    slip = _carry(hist.slip, n_hat, spin_angle)
-    slip = V.project_tangent(slip + u_t * dt, n_hat)
-    c_t = damping_factor(mat.e_t) * jnp.sqrt(mat.k_t * geom.mass)
+    slip = V.project_tangent(_carry(hist.slip, n_hat, spin_angle) + u_t * dt, n_hat)
+    c_t = damping_factor(mat.e_t) * jnp.sqrt(mat.k_t / mat.k_n) * sqrt_km
     cap = mat.mu_s * f_n_abs
     if model.friction == "cundall":
-        f_t, slip = _slider(slip, mat.k_t, c_t * u_t, cap)
+        f_t, slip = _slider(slip, mat.k_t, u_t * c_t, cap)
     else:  # pkdgrav reset rule
-        trial = mat.k_t * slip + c_t * u_t
+        trial = slip * mat.k_t + u_t * c_t
         over = V.safe_norm(trial) > cap
         u_t_abs = V.safe_norm(u_t)
-        t_hat = u_t * V.safe_div(1.0, u_t_abs)
-        sliding = jnp.minimum(cap, c_t * u_t_abs) * t_hat
-        f_t = jnp.where(over, sliding, trial)
-        slip = jnp.where(over, 0.0, slip)
+        sliding = u_t * V.safe_div(jnp.minimum(cap, c_t * u_t_abs), u_t_abs)
+        f_t = V.where(over, sliding, trial)
+        slip = V.where(over, slip * 0.0, slip)
 
-    moment = jnp.zeros_like(f_t)
+    moment = f_t * 0.0
     roll, twist = hist.roll, hist.twist
     br = mat.beta * geom.r_eff
     if model.rolling:
-        w_rel_t = V.project_tangent(geom.w_rel, n_hat)
-        v_r = w_rel_t + geom.arm_coef * V.cross(n_hat, u_t)
-        roll = _carry(roll, n_hat, spin_angle)
-        roll = V.project_tangent(roll + v_r * dt, n_hat)
+        v_r = V.project_tangent(geom.w_rel, n_hat) + V.cross(n_hat, u_t) * geom.arm_coef
+        roll = V.project_tangent(_carry(roll, n_hat, spin_angle) + v_r * dt, n_hat)
         k_r = mat.k_n * br**2
         c_r = c_n * br**2
-        m_r, roll = _slider(roll, k_r, c_r * v_r, mat.mu_r * br * f_n_abs)
+        m_r, roll = _slider(roll, k_r, v_r * c_r, mat.mu_r * br * f_n_abs)
         moment = moment + m_r
     if model.twisting:
         w_tw = V.dot(geom.w_rel, n_hat)
@@ -196,15 +193,15 @@ def contact_law(
         cap_q = mat.mu_t * br * mat.mu_s * f_n_abs
         m_q = jnp.clip(trial, -cap_q, cap_q)
         twist = jnp.where(jnp.abs(trial) > cap_q, V.safe_div(m_q - c_q * w_tw, k_q), twist)
-        moment = moment + m_q * n_hat
+        moment = moment + n_hat * m_q
 
-    zero = jnp.zeros_like
-    force = jnp.where(touching, f_n + f_t, zero(f_t))
-    f_t = jnp.where(touching, f_t, zero(f_t))
-    moment = jnp.where(touching, moment, zero(moment))
+    zero = f_t * 0.0
+    force = V.where(touching, f_n + f_t, zero)
+    f_t = V.where(touching, f_t, zero)
+    moment = V.where(touching, moment, zero)
     new_hist = ContactHistory(
-        jnp.where(touching, slip, zero(slip)),
-        jnp.where(touching, roll, zero(roll)),
-        jnp.where(touching, twist, zero(twist)),
+        V.where(touching, slip, zero),
+        V.where(touching, roll, zero),
+        jnp.where(touching, twist, 0.0),
     )
     return force, f_t, moment, new_hist

@@ -1,9 +1,10 @@
-"""Contact forces and torques on every particle, from its neighbour slots and the walls.
+"""Contact forces and torques on every particle, from the pair and wall lists.
 
-Each pair is evaluated once per side, *in a canonical orientation* (from the
-lower index to the higher), so both sides compute bit-identical numbers: the
-force on ``j`` is exactly minus the force on ``i``, the history stored in the
-two slots stays identical, and no scatter-add is needed.
+Each near pair is evaluated once, oriented from its lower index ``lo`` to its
+higher index ``hi``; the force on ``hi`` is exactly minus the force on
+``lo`` and the moments are equal and opposite, so linear and angular momentum
+are conserved to round-off. Per-particle sums are ``segment_sum`` over the
+pair ends (out-of-range sentinel entries are dropped).
 """
 
 from __future__ import annotations
@@ -16,9 +17,14 @@ from . import _vec as V
 from ._contact import ContactGeometry, ContactHistory, ContactModel, contact_law
 from ._material import Material
 from ._neighbors import NeighborConfig, displacement
+from ._vec import V3
 from ._walls import Walls
 
 __all__ = ["pair_forces", "wall_forces"]
+
+
+def _segment(values: V3, ids, n) -> V3:
+    return values.map(lambda c: jax.ops.segment_sum(c, ids, num_segments=n))
 
 
 def pair_forces(
@@ -26,67 +32,58 @@ def pair_forces(
     cfg: NeighborConfig,
     mat: Material,
     dt,
-    pos_t: Array,
-    vel_t: Array,
-    spin_t: Array,
+    pos: V3,
+    vel: V3,
+    spin: V3,
     radius: Array,
     cmass: Array,
-    idx: Array,
+    lo: Array,
+    hi: Array,
     hist: ContactHistory,
 ):
-    """Per-particle contact force and torque from the slots ``idx`` ``(K, N)``.
+    """Per-particle contact force and torque from the pair list ``lo``, ``hi`` ``(P,)``.
 
-    Vectors are component-first: ``pos_t`` etc. have shape ``(3, N)``.
-    Returns ``force (3, N)``, ``torque (3, N)``, the new slot history,
-    the number of touching slots and the largest overlap / smaller radius.
+    ``pos``, ``vel``, ``spin`` are :class:`V3` of ``(N,)`` components.
+    Returns ``force`` and ``torque`` (:class:`V3`, ``(N,)``), the new pair
+    history, the number of touching pairs and the largest overlap / smaller
+    radius.
     """
     n = radius.shape[0]
-    valid = idx < n
-    j = jnp.minimum(idx, n - 1)
-    own = jnp.arange(n, dtype=idx.dtype)[None, :]
-    p_is_lo = own < idx  # canonical orientation: lo -> hi
-
-    def lo_hi(field_t, field_j):
-        mine = jnp.broadcast_to(field_t[..., None, :], field_j.shape)
-        return jnp.where(p_is_lo, mine, field_j), jnp.where(p_is_lo, field_j, mine)
-
-    r_lo, r_hi = lo_hi(pos_t, pos_t[:, j])
-    v_lo, v_hi = lo_hi(vel_t, vel_t[:, j])
-    w_lo, w_hi = lo_hi(spin_t, spin_t[:, j])
-    s_lo, s_hi = lo_hi(radius, radius[j])
-    m_lo, m_hi = lo_hi(cmass, cmass[j])
-
-    rho = displacement(r_hi, r_lo, cfg)
+    valid = hi < n
+    i, j = jnp.minimum(lo, n - 1), jnp.minimum(hi, n - 1)
+    take = lambda f, k: f.map(lambda c: c[k])  # noqa: E731
+    s_lo, s_hi = radius[i], radius[j]
+    m_lo, m_hi = cmass[i], cmass[j]
+    w_lo, w_hi = take(spin, i), take(spin, j)
+    rho = displacement(take(pos, j), take(pos, i), cfg)
     d = V.safe_norm(rho)
     n_hat = rho * V.safe_div(1.0, d)
     overlap = jnp.where(valid, s_lo + s_hi - d, 0.0)
     l_lo = V.safe_div(s_lo**2 - s_hi**2 + d**2, 2.0 * d)
     l_hi = d - l_lo
-    u = v_hi - v_lo + l_hi * V.cross(n_hat, w_hi) + l_lo * V.cross(n_hat, w_lo)
+    u = take(vel, j) - take(vel, i) + V.cross(n_hat, w_hi) * l_hi + V.cross(n_hat, w_lo) * l_lo
     geom = ContactGeometry(
         n_hat=n_hat,
         overlap=overlap,
         u=u,
         w_rel=w_hi - w_lo,
-        w_mean=0.5 * (w_lo + w_hi),
+        w_mean=(w_lo + w_hi) * 0.5,
         arm_coef=V.safe_div(l_lo - l_hi, 2.0 * l_lo * l_hi),
         r_eff=s_lo * s_hi / (s_lo + s_hi),
         mass=m_lo * m_hi / (m_lo + m_hi),
     )
     force, f_t, moment, hist = contact_law(model, mat, dt, geom, hist)
-
-    sign = jnp.where(p_is_lo, 1.0, -1.0).astype(force.dtype)
-    arm = jnp.where(p_is_lo, l_lo, l_hi)
-    torque = arm * V.cross(n_hat, f_t) + sign * moment
+    # Materialise the law's results once; without the barrier XLA fuses the
+    # whole law into every consumer below and evaluates it many times over.
+    force, f_t, moment, n_hat, l_lo, l_hi = jax.lax.optimization_barrier(
+        (force, f_t, moment, n_hat, l_lo, l_hi)
+    )
+    lever = V.cross(n_hat, f_t)
+    total_force = _segment(force, lo, n) - _segment(force, hi, n)
+    total_torque = _segment(lever * l_lo + moment, lo, n) + _segment(lever * l_hi - moment, hi, n)
     touching = overlap > 0
     ratio = jnp.max(jnp.where(touching, overlap / jnp.minimum(s_lo, s_hi), 0.0), initial=0.0)
-    return (
-        jnp.sum(sign * force, axis=1),
-        jnp.sum(torque, axis=1),
-        hist,
-        jnp.sum(touching) // 2,
-        ratio,
-    )
+    return total_force, total_torque, hist, jnp.sum(touching), ratio
 
 
 def wall_forces(
@@ -94,43 +91,52 @@ def wall_forces(
     walls: Walls,
     time,
     dt,
-    pos_t: Array,
-    vel_t: Array,
-    spin_t: Array,
+    pos: V3,
+    vel: V3,
+    spin: V3,
     radius: Array,
     cmass: Array,
+    wall_p: Array,
+    wall_w: Array,
     hist: ContactHistory,
 ):
-    """Force and torque ``(3, N)`` on every particle from the ``W`` walls.
+    """Force and torque (:class:`V3`, ``(N,)``) from the particle-wall list ``(Q,)``.
 
     The wall is a neighbour of infinite mass and radius; the contact point is
     on the wall surface, so the lever arm is the centre's distance to it.
     """
+    n = radius.shape[0]
     if walls.count == 0:
-        zeros = jnp.zeros_like(pos_t)
-        return zeros, zeros, hist, jnp.asarray(0), jnp.asarray(0.0, pos_t.dtype)
-    wall_pos = walls.position(time).T[:, :, None]  # (3, W, 1)
-    wall_vel = walls.velocity(time).T[:, :, None]
-    normal = walls.normal.T[:, :, None]
-    dist = V.dot(pos_t[:, None, :] - wall_pos, normal)  # (W, N), centre to plane
-    overlap = jnp.where(dist > -radius, radius - dist, 0.0)
-    n_hat = jnp.broadcast_to(-normal, (3,) + dist.shape)  # from particle to wall
-    l_p = dist
-    w_p = spin_t[:, None, :]
-    u = wall_vel - vel_t[:, None, :] + l_p * V.cross(n_hat, w_p)
+        zero = pos * 0.0
+        return zero, zero, hist, jnp.asarray(0), jnp.asarray(0.0, radius.dtype)
+    valid = wall_p < n
+    i = jnp.minimum(wall_p, n - 1)
+    rows = lambda a: V3.from_array(a[wall_w], axis=1)  # noqa: E731
+    wall_pos, wall_vel, normal = (
+        rows(walls.position(time)),
+        rows(walls.velocity(time)),
+        rows(walls.normal),
+    )
+    take = lambda f: f.map(lambda c: c[i])  # noqa: E731
+    s, w_p = radius[i], take(spin)
+    dist = V.dot(take(pos) - wall_pos, normal)  # centre to plane
+    overlap = jnp.where(valid & (dist > -s), s - dist, 0.0)
+    n_hat = -normal  # from particle to wall
+    u = wall_vel - take(vel) + V.cross(n_hat, w_p) * dist
     geom = ContactGeometry(
         n_hat=n_hat,
         overlap=overlap,
         u=u,
-        w_rel=jnp.broadcast_to(-w_p, n_hat.shape),
-        w_mean=jnp.broadcast_to(0.5 * w_p, n_hat.shape),
-        arm_coef=V.safe_div(-1.0, 2.0 * l_p),
-        r_eff=jnp.broadcast_to(radius, dist.shape),
-        mass=jnp.broadcast_to(cmass, dist.shape),
+        w_rel=-w_p,
+        w_mean=w_p * 0.5,
+        arm_coef=V.safe_div(-1.0, 2.0 * dist),
+        r_eff=s,
+        mass=cmass[i],
     )
-    mat = jax.tree.map(lambda x: x[:, None], walls.material)
+    mat = jax.tree.map(lambda x: x[wall_w], walls.material)
     force, f_t, moment, hist = contact_law(model, mat, dt, geom, hist)
-    torque = l_p * V.cross(n_hat, f_t) + moment
+    force, f_t, moment, dist = jax.lax.optimization_barrier((force, f_t, moment, dist))
+    torque = V.cross(n_hat, f_t) * dist + moment
     touching = overlap > 0
-    ratio = jnp.max(jnp.where(touching, overlap / radius, 0.0), initial=0.0)
-    return jnp.sum(force, axis=1), jnp.sum(torque, axis=1), hist, jnp.sum(touching), ratio
+    ratio = jnp.max(jnp.where(touching, overlap / s, 0.0), initial=0.0)
+    return _segment(force, wall_p, n), _segment(torque, wall_p, n), hist, jnp.sum(touching), ratio

@@ -18,6 +18,7 @@ from ._contact import ContactHistory
 from ._forces import pair_forces, wall_forces
 from ._state import Contacts, Diagnostics, State
 from ._system import Params, System
+from ._vec import V3
 
 __all__ = ["step", "accelerations", "wrap_periodic"]
 
@@ -29,12 +30,16 @@ def wrap_periodic(pos, system: System):
     return jnp.mod(pos, jnp.asarray(box, pos.dtype))
 
 
-def _rebuild(state: State, pos, system: System):
+def _rebuild(state: State, pos, wall_pos, params: Params, system: System):
     cfg = system.neighbors
-    fresh = nb.build(pos, state.radius, state.body, cfg, state.nbrs.n_builds)
-    hist = nb.remap_history(state.nbrs.idx, fresh.idx, state.contacts.pairs)
+    fresh = nb.build(
+        pos, state.radius, state.body, cfg, wall_pos, params.walls.normal, state.nbrs.n_builds
+    )
+    pairs, walls = nb.remap_history(
+        state.nbrs, fresh, state.contacts.pairs, state.contacts.walls, params.walls.count
+    )
     fresh = eqx.tree_at(lambda s: s.overflow, fresh, state.nbrs.overflow | fresh.overflow)
-    return fresh, hist
+    return fresh, Contacts(pairs=pairs, walls=walls)
 
 
 def accelerations(state: State, params: Params, system: System, vel, spin, time):
@@ -43,7 +48,7 @@ def accelerations(state: State, params: Params, system: System, vel, spin, time)
     Returns ``(acc (N, 3), ang_acc (N, 3), contacts, diagnostics)``; the new
     contact history is the one carried over one step of ``params.dt``.
     """
-    pos_t, vel_t, spin_t = state.pos.T, vel.T, spin.T
+    pos_t, vel_t, spin_t = (V3.from_array(a, axis=1) for a in (state.pos, vel, spin))
     dt = params.dt
     with jax.named_scope("contacts"):
         f_p, t_p, h_p, n_p, ov_p = pair_forces(
@@ -56,7 +61,8 @@ def accelerations(state: State, params: Params, system: System, vel, spin, time)
             spin_t,
             state.radius,
             state.contact_mass,
-            state.nbrs.idx,
+            state.nbrs.lo,
+            state.nbrs.hi,
             state.contacts.pairs,
         )
     with jax.named_scope("walls"):
@@ -70,10 +76,12 @@ def accelerations(state: State, params: Params, system: System, vel, spin, time)
             spin_t,
             state.radius,
             state.contact_mass,
+            state.nbrs.wall_p,
+            state.nbrs.wall_w,
             state.contacts.walls,
         )
-    acc = (f_p + f_w).T / state.mass[:, None] + params.gravity
-    ang_acc = (t_p + t_w).T / state.inertia[:, None]
+    acc = (f_p + f_w).stack(axis=1) / state.mass[:, None] + params.gravity
+    ang_acc = (t_p + t_w).stack(axis=1) / state.inertia[:, None]
     diag = Diagnostics(
         n_pair_contacts=n_p.astype(jnp.int32),
         n_wall_contacts=n_w.astype(jnp.int32),
@@ -99,15 +107,14 @@ def step(state: State, params: Params, system: System) -> State:
         pos = wrap_periodic(state.pos + dt * vel_half, system)
         time = state.time + dt
     with jax.named_scope("neighbors"):
-        rebuild = nb.needs_rebuild(pos, state.nbrs, system.neighbors)
-        nbrs, pair_hist = jax.lax.cond(
+        wall_pos = params.walls.position(time)
+        rebuild = nb.needs_rebuild(pos, wall_pos, state.nbrs, system.neighbors)
+        nbrs, contacts = jax.lax.cond(
             rebuild,
-            lambda: _rebuild(state, pos, system),
-            lambda: (state.nbrs, state.contacts.pairs),
+            lambda: _rebuild(state, pos, wall_pos, params, system),
+            lambda: (state.nbrs, state.contacts),
         )
-    moved = dataclasses.replace(
-        state, pos=pos, nbrs=nbrs, contacts=Contacts(pair_hist, state.contacts.walls)
-    )
+    moved = dataclasses.replace(state, pos=pos, nbrs=nbrs, contacts=contacts)
     acc, ang_acc, contacts, diag = accelerations(
         moved, params, system, vel_half + half * state.acc, spin_half + half * state.ang_acc, time
     )
@@ -127,8 +134,9 @@ def step(state: State, params: Params, system: System) -> State:
     )
 
 
-def initial_history(n: int, capacity: int, n_walls: int, dtype) -> Contacts:
+def initial_history(cfg, dtype) -> Contacts:
+    """Zero history for the pair and wall lists of ``cfg`` (a NeighborConfig)."""
     return Contacts(
-        pairs=ContactHistory.zeros((capacity, n), dtype),
-        walls=ContactHistory.zeros((n_walls, n), dtype),
+        pairs=ContactHistory.zeros((cfg.pair_capacity,), dtype),
+        walls=ContactHistory.zeros((cfg.wall_capacity,), dtype),
     )

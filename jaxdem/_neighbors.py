@@ -1,24 +1,33 @@
-"""Neighbour lists with fixed per-particle slots, a Verlet skin and overflow flags.
+"""Neighbour lists: a half pair list and a particle-wall list, with a Verlet skin.
 
-Layout: ``idx`` has shape ``(K, N)``: column ``p`` lists the (up to ``K``)
-particles within ``s_p + s_j + skin`` of ``p``; empty slots hold ``N``. Each
-particle sums its own slots, so contact forces need gathers but no
-scatter-add (XLA's CPU backend is slow at scatters).
+Layout (all capacities static, sentinel ``N`` for an empty entry):
 
-Backends (chosen by name in :class:`NeighborConfig`):
+- ``idx`` ``(K, N)``: column ``p`` lists the neighbours ``j > p`` within
+  ``s_p + s_j + skin`` (each pair once, from its lower index).
+- ``lo``, ``hi`` ``(P,)``: the same pairs as a flat list (sorted by ``lo``);
+  the contact law runs over this list, so its cost scales with the number of
+  near pairs, not with ``K N``. Measured on XLA's CPU backend: evaluating
+  only the ~22k near pairs of the settled 6400-sphere box and scatter-adding
+  the results is several times faster than evaluating fixed ``(K, N)``
+  slots from both sides (benchmarks/README.md).
+- ``wall_p``, ``wall_w`` ``(Q,)``: particle-wall pairs within ``s_p + skin``
+  of the wall plane.
+
+Backends for the candidate search (chosen by name in :class:`NeighborConfig`):
 
 - ``"cell"`` (default): particles are binned into cubic cells of side
-  ``cell_size`` (>= the largest pair cutoff) keyed by a spatial hash of the
+  ``cell_size`` (>= the largest pair reach) keyed by a spatial hash of the
   integer cell coordinates, so free space is unbounded; candidates come from
-  the 27 surrounding cells, each holding at most ``cell_capacity`` particles.
-  In a periodic box the hash is the exact linear cell index.
+  the 27 surrounding cells, each holding at most ``cell_capacity``
+  particles. In a periodic box the hash is the exact linear cell index.
 - ``"brute"``: all N^2 pairs; the reference for tests and tiny systems.
 - ``"jaxmd"``: ``jax_md.partition.neighbor_list`` (optional dependency).
 
-A build never drops a neighbour silently: when a cell holds more than
-``cell_capacity`` particles or a particle has more than ``K`` neighbours the
-sticky ``overflow`` flag is set, and the driver reallocates and redoes the
-work (``Simulation.run``).
+A build never drops a neighbour silently: when a cell, a particle's slots,
+the pair list or the wall list would overflow, the sticky ``overflow`` flag is
+set, and the driver grows the capacities and redoes the work
+(``Simulation.run``). Contact history is keyed by the pair and carried from
+the old lists to the new ones by :func:`remap_history`.
 """
 
 from __future__ import annotations
@@ -31,6 +40,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from ._contact import ContactHistory
+from ._vec import V3
 
 __all__ = ["NeighborConfig", "NeighborList", "build", "needs_rebuild", "remap_history"]
 
@@ -41,7 +51,9 @@ class NeighborConfig(eqx.Module):
     """Static structure of the neighbour search.
 
     Attributes:
-        capacity: slots per particle ``K``.
+        capacity: slots per particle ``K`` (neighbours with a higher index).
+        pair_capacity: length ``P`` of the pair list.
+        wall_capacity: length ``Q`` of the particle-wall list.
         skin: Verlet skin [m]; the list is rebuilt when a particle has moved
             more than ``skin / 2`` since the last build.
         cell_size: cell side [m], at least ``2 max(radius) + skin``.
@@ -53,6 +65,8 @@ class NeighborConfig(eqx.Module):
     """
 
     capacity: int = eqx.field(static=True)
+    pair_capacity: int = eqx.field(static=True)
+    wall_capacity: int = eqx.field(static=True)
     skin: float = eqx.field(static=True)
     cell_size: float = eqx.field(static=True)
     cell_capacity: int = eqx.field(static=True, default=16)
@@ -80,39 +94,58 @@ class NeighborConfig(eqx.Module):
 
 
 class NeighborList(eqx.Module):
-    """Slots plus the bookkeeping of the skin criterion.
+    """The lists plus the bookkeeping of the skin criterion.
 
     Attributes:
-        idx: ``(K, N)`` int32 neighbour indices, ``N`` marks an empty slot.
-        ref_pos: ``(N, 3)`` positions at the last build.
+        idx: ``(K, N)`` int32 neighbours with a higher index (``N``: empty).
+        lo, hi: ``(P,)`` int32 pair list (``lo < hi``; ``N``: empty entry).
+        wall_p, wall_w: ``(Q,)`` int32 particle and wall of each
+            particle-wall candidate (``N`` / ``0`` when empty).
+        ref_pos: ``(N, 3)`` particle positions at the last build.
+        ref_wall: ``(W, 3)`` wall reference points at the last build.
         overflow: sticky flag: some build since the last reallocation lost
             neighbours (results after it are invalid and must be redone).
         n_builds: number of builds so far (int32).
-        max_count: largest neighbour count of any particle at the last build.
+        max_count: largest per-particle count at the last build.
         max_occupancy: largest number of particles in one cell at the last build.
+        n_pairs, n_wall_pairs: entries used in the pair and wall lists.
     """
 
     idx: Array
+    lo: Array
+    hi: Array
+    wall_p: Array
+    wall_w: Array
     ref_pos: Array
+    ref_wall: Array
     overflow: Array
     n_builds: Array
     max_count: Array
     max_occupancy: Array
+    n_pairs: Array
+    n_wall_pairs: Array
 
 
 def displacement(a, b, cfg: NeighborConfig):
-    """``a - b`` with the minimum-image convention in a periodic box; ``(3, ...)``."""
+    """``a - b`` (:class:`V3` or ``(3, ...)`` arrays), minimum image when periodic."""
     d = a - b
-    if cfg.periodic_box is not None:
-        box = jnp.asarray(cfg.periodic_box, d.dtype).reshape((3,) + (1,) * (d.ndim - 1))
-        d = d - box * jnp.round(d / box)
-    return d
+    if cfg.periodic_box is None:
+        return d
+    if isinstance(d, V3):
+        box = cfg.periodic_box
+        return V3(*(c - L * jnp.round(c / L) for c, L in zip((d.x, d.y, d.z), box, strict=True)))
+    box = jnp.asarray(cfg.periodic_box, d.dtype).reshape((3,) + (1,) * (d.ndim - 1))
+    return d - box * jnp.round(d / box)
 
 
-def needs_rebuild(pos: Array, nbrs: NeighborList, cfg: NeighborConfig) -> Array:
-    """True when some particle moved more than half the skin since the last build."""
+def needs_rebuild(pos: Array, wall_pos: Array, nbrs: NeighborList, cfg: NeighborConfig) -> Array:
+    """True when a particle or a wall moved more than half the skin since the last build."""
     d = displacement(pos.T, nbrs.ref_pos.T, cfg)
-    return jnp.max(jnp.sum(d * d, axis=0)) > (0.5 * cfg.skin) ** 2
+    limit = (0.5 * cfg.skin) ** 2
+    moved = jnp.max(jnp.sum(d * d, axis=0)) > limit
+    if wall_pos.shape[0]:
+        moved = moved | (jnp.max(jnp.sum((wall_pos - nbrs.ref_wall) ** 2, axis=1)) > limit)
+    return moved
 
 
 def _compact(cand, mask, n, capacity):
@@ -135,7 +168,7 @@ def _pair_mask(pos_t, radius, body, cand, cfg):
     own = jnp.arange(n)[None, :]
     return (
         (cand < n)
-        & (cand != own)
+        & (cand > own)
         & (body[safe] != body[None, :])
         & (jnp.sum(d * d, axis=0) < reach**2)
     )
@@ -177,9 +210,61 @@ def _candidates_brute(n):
     return jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], (n, n))
 
 
-def build(pos: Array, radius: Array, body: Array, cfg: NeighborConfig, n_builds=0) -> NeighborList:
-    """Build the neighbour list from scratch at positions ``pos`` ``(N, 3)``."""
+def _flatten_pairs(idx, capacity):
+    """The valid slots of ``idx`` ``(K, N)`` as a flat ``(capacity,)`` list, ``p``-major.
+
+    Returns ``lo``, ``hi``, the pair index of every slot (``-1`` if empty) and
+    the number of pairs.
+    """
+    k, n = idx.shape
+    flat_hi = idx.T.reshape(-1)
+    flat_lo = jnp.repeat(jnp.arange(n, dtype=jnp.int32), k)
+    valid = flat_hi < n
+    rank = jnp.cumsum(valid) - 1
+    target = jnp.where(valid, rank, capacity)  # out of range: dropped
+    lo = jnp.full((capacity,), n, jnp.int32).at[target].set(flat_lo, mode="drop")
+    hi = jnp.full((capacity,), n, jnp.int32).at[target].set(flat_hi, mode="drop")
+    slot_pair = jnp.where(valid, rank, -1).reshape(n, k).T
+    return lo, hi, slot_pair.astype(jnp.int32), jnp.sum(valid)
+
+
+def _wall_candidates(pos, radius, wall_pos, wall_normal, cfg):
+    """Particle-wall pairs within ``s_p + skin`` of the plane, sorted by (p, w)."""
+    n, w = pos.shape[0], wall_pos.shape[0]
+    q = cfg.wall_capacity
+    if w == 0:
+        empty = jnp.full((q,), n, jnp.int32)
+        return empty, jnp.zeros((q,), jnp.int32), jnp.asarray(0, jnp.int32)
+    dist = jnp.einsum("nk,wk->nw", pos, wall_normal) - jnp.sum(wall_pos * wall_normal, axis=1)
+    r = radius[:, None]
+    near = (dist < r + cfg.skin) & (dist > -r - cfg.skin)  # (N, W), p-major
+    flat = near.reshape(-1)
+    rank = jnp.cumsum(flat) - 1
+    target = jnp.where(flat, rank, q)
+    ps = jnp.repeat(jnp.arange(n, dtype=jnp.int32), w)
+    ws = jnp.tile(jnp.arange(w, dtype=jnp.int32), n)
+    wall_p = jnp.full((q,), n, jnp.int32).at[target].set(ps, mode="drop")
+    wall_w = jnp.zeros((q,), jnp.int32).at[target].set(ws, mode="drop")
+    return wall_p, wall_w, jnp.sum(flat).astype(jnp.int32)
+
+
+def build(
+    pos: Array,
+    radius: Array,
+    body: Array,
+    cfg: NeighborConfig,
+    wall_pos: Array | None = None,
+    wall_normal: Array | None = None,
+    n_builds=0,
+) -> NeighborList:
+    """Build the neighbour lists from scratch at positions ``pos`` ``(N, 3)``.
+
+    ``wall_pos`` and ``wall_normal`` ``(W, 3)`` are the walls' current points
+    and normals (none if omitted).
+    """
     n = pos.shape[0]
+    if wall_pos is None:
+        wall_pos = wall_normal = jnp.zeros((0, 3), pos.dtype)
     pos_t = pos.T
     if cfg.backend == "cell":
         cand, occupancy = _candidates_cell(pos_t, cfg)
@@ -193,41 +278,116 @@ def build(pos: Array, radius: Array, body: Array, cfg: NeighborConfig, n_builds=
         cand, occupancy, cell_overflow = candidates_jaxmd(pos, radius, cfg)
     mask = _pair_mask(pos_t, radius, body, cand, cfg)
     idx, max_count = _compact(cand, mask, n, cfg.capacity)
-    overflow = cell_overflow | (max_count > cfg.capacity)
+    lo, hi, _, n_pairs = _flatten_pairs(idx, cfg.pair_capacity)
+    wall_p, wall_w, n_wall = _wall_candidates(pos, radius, wall_pos, wall_normal, cfg)
+    overflow = (
+        cell_overflow
+        | (max_count > cfg.capacity)
+        | (n_pairs > cfg.pair_capacity)
+        | (n_wall > cfg.wall_capacity)
+    )
     return NeighborList(
         idx=idx,
+        lo=lo,
+        hi=hi,
+        wall_p=wall_p,
+        wall_w=wall_w,
         ref_pos=pos,
+        ref_wall=wall_pos,
         overflow=overflow,
         n_builds=jnp.asarray(n_builds, jnp.int32) + 1,
         max_count=max_count.astype(jnp.int32),
         max_occupancy=jnp.asarray(occupancy, jnp.int32),
+        n_pairs=n_pairs.astype(jnp.int32),
+        n_wall_pairs=n_wall,
     )
 
 
-def remap_history(old_idx: Array, new_idx: Array, hist: ContactHistory) -> ContactHistory:
-    """Move each pair's history from its old slot to its new one (keyed by the pair).
+def _gather_history(hist: ContactHistory, src, ok) -> ContactHistory:
+    """``hist[src]`` where ``ok``, else zero (pytree of 1-D leaves)."""
+    size = jax.tree.leaves(hist)[0].shape[0]
+    safe = jnp.clip(src, 0, max(size - 1, 0))
+    return jax.tree.map(lambda h: jnp.where(ok, h[safe], 0).astype(h.dtype), hist)
 
-    A pair present in both lists keeps its history bit for bit; a new pair
-    starts at zero. ``old_idx`` and ``new_idx`` may have different capacities.
+
+def remap_history(
+    old: NeighborList, new: NeighborList, pairs: ContactHistory, walls: ContactHistory, n_walls: int
+):
+    """Carry each contact's history from the old lists to the new ones.
+
+    Keyed by the pair: a pair (or particle-wall contact) present in both lists
+    keeps its history bit for bit, a new one starts at zero. The lists may
+    have different capacities.
     """
-    n = new_idx.shape[1]
-    match = (new_idx[:, None, :] == old_idx[None, :, :]) & (new_idx[:, None, :] < n)
-
-    def move(h):  # h: (..., K_old, N) -> (..., K_new, N)
-        return jnp.sum(jnp.where(match, h[..., None, :, :], 0), axis=-2)
-
-    return jax.tree.map(move, hist)
-
-
-def resize(nbrs: NeighborList, hist: ContactHistory, capacity: int):
-    """Pad (or keep) the slot axis to ``capacity`` without losing any pair."""
-    k, n = nbrs.idx.shape
-    if capacity < k:
-        raise ValueError("resize only grows the neighbour capacity")
-    pad = capacity - k
-    idx = jnp.concatenate([nbrs.idx, jnp.full((pad, n), n, nbrs.idx.dtype)])
-    hist = jax.tree.map(
-        lambda h: jnp.concatenate([h, jnp.zeros(h.shape[:-2] + (pad, n), h.dtype)], axis=-2),
-        hist,
+    n = new.idx.shape[1]
+    _, _, old_slot_pair, _ = _flatten_pairs(old.idx, old.lo.shape[0])
+    # For each new slot (k, p): the old slot of p holding the same neighbour.
+    match = (new.idx[:, None, :] == old.idx[None, :, :]) & (new.idx[:, None, :] < n)
+    src_slot = jnp.sum(jnp.where(match, old_slot_pair[None, :, :] + 1, 0), axis=1) - 1
+    flat_src = src_slot.T.reshape(-1)
+    valid = new.idx.T.reshape(-1) < n
+    rank = jnp.cumsum(valid) - 1
+    p_cap = new.lo.shape[0]
+    src = (
+        jnp.full((p_cap,), -1, jnp.int32)
+        .at[jnp.where(valid, rank, p_cap)]
+        .set(flat_src.astype(jnp.int32), mode="drop")
     )
-    return eqx.tree_at(lambda s: s.idx, nbrs, idx), hist
+    new_pairs = _gather_history(pairs, src, src >= 0)
+    if n_walls == 0:
+        return new_pairs, _gather_history(walls, jnp.zeros_like(new.wall_p), new.wall_p < 0)
+    key_old = jnp.where(old.wall_p < n, old.wall_p * n_walls + old.wall_w, jnp.iinfo(jnp.int32).max)
+    key_new = new.wall_p * n_walls + new.wall_w
+    at = jnp.searchsorted(key_old, key_new)
+    hit = (jnp.take(key_old, jnp.minimum(at, key_old.shape[0] - 1)) == key_new) & (new.wall_p < n)
+    return new_pairs, _gather_history(walls, at, hit)
+
+
+def resize(nbrs: NeighborList, pairs: ContactHistory, walls: ContactHistory, cfg: NeighborConfig):
+    """Grow the lists to the capacities of ``cfg`` without losing any entry."""
+    k, n = nbrs.idx.shape
+
+    def grow(a, size, fill, axis=0):
+        pad = size - a.shape[axis]
+        if pad < 0:
+            raise ValueError("resize only grows neighbour capacities")
+        widths = [(0, 0)] * a.ndim
+        widths[axis] = (0, pad)
+        return jnp.pad(a, widths, constant_values=fill)
+
+    p, q = cfg.pair_capacity, cfg.wall_capacity
+    nbrs = eqx.tree_at(
+        lambda s: (s.idx, s.lo, s.hi, s.wall_p, s.wall_w),
+        nbrs,
+        (
+            grow(nbrs.idx, cfg.capacity, n),
+            grow(nbrs.lo, p, n),
+            grow(nbrs.hi, p, n),
+            grow(nbrs.wall_p, q, n),
+            grow(nbrs.wall_w, q, 0),
+        ),
+    )
+    pairs = jax.tree.map(lambda h: grow(h, p, 0), pairs)
+    walls = jax.tree.map(lambda h: grow(h, q, 0), walls)
+    return nbrs, pairs, walls
+
+
+def empty(n: int, cfg: NeighborConfig, n_walls: int, dtype) -> NeighborList:
+    """Lists with every entry empty (shapes of ``cfg``), to be filled by :func:`build`."""
+    p, q = cfg.pair_capacity, cfg.wall_capacity
+    zero = jnp.asarray(0, jnp.int32)
+    return NeighborList(
+        idx=jnp.full((cfg.capacity, n), n, jnp.int32),
+        lo=jnp.full((p,), n, jnp.int32),
+        hi=jnp.full((p,), n, jnp.int32),
+        wall_p=jnp.full((q,), n, jnp.int32),
+        wall_w=jnp.zeros((q,), jnp.int32),
+        ref_pos=jnp.zeros((n, 3), dtype),
+        ref_wall=jnp.zeros((n_walls, 3), dtype),
+        overflow=jnp.asarray(False),
+        n_builds=zero,
+        max_count=zero,
+        max_occupancy=zero,
+        n_pairs=zero,
+        n_wall_pairs=zero,
+    )

@@ -15,15 +15,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _neighbors as nb
 from ._contact import ContactModel
 from ._integrate import accelerations, initial_history, step
 from ._material import Material
-from ._neighbors import NeighborConfig, build, resize
+from ._neighbors import NeighborConfig
 from ._state import Diagnostics, State
 from ._system import Params, System
 from ._walls import Walls, no_walls
 
 __all__ = ["Simulation", "make_state"]
+
+# Neighbour capacities are sized to the counts found times this factor.
+HEADROOM = 1.3
 
 
 def _vec3(name, value, n, dtype):
@@ -77,11 +81,8 @@ def make_state(
         raise ValueError("every mass must be > 0 (check masses= or density=).")
     body = np.arange(n, dtype=np.int32) if body_ids is None else np.asarray(body_ids, np.int32)
     zero3 = np.zeros((n, 3), dtype)
-    empty_nbrs = build(
-        jnp.asarray(pos[:1]),
-        jnp.asarray(radius[:1]),
-        jnp.asarray(body[:1]),
-        NeighborConfig(capacity=1, skin=0.0, cell_size=1.0, backend="brute"),
+    placeholder = NeighborConfig(
+        capacity=1, pair_capacity=1, wall_capacity=1, skin=0.0, cell_size=1.0, backend="brute"
     )
     return State(
         pos=jnp.asarray(pos),
@@ -96,8 +97,8 @@ def make_state(
         contact_mass=jnp.asarray(mass.astype(dtype)),
         time=jnp.asarray(0.0, dtype),
         step_count=jnp.asarray(0, jnp.int32),
-        nbrs=empty_nbrs,  # placeholder, replaced by Simulation.create
-        contacts=initial_history(n, 1, 0, dtype),
+        nbrs=nb.empty(n, placeholder, 0, dtype),  # sized by Simulation.create
+        contacts=initial_history(placeholder, dtype),
         diagnostics=Diagnostics(
             n_pair_contacts=jnp.asarray(0, jnp.int32),
             n_wall_contacts=jnp.asarray(0, jnp.int32),
@@ -180,6 +181,8 @@ class Simulation(eqx.Module):
         n = state.n
         cfg = NeighborConfig(
             capacity=capacity or 8,
+            pair_capacity=max(4 * n, 64),
+            wall_capacity=max(n, 16) if walls.count else 1,
             skin=skin,
             cell_size=2.0 * r_max + skin,
             cell_capacity=8,
@@ -193,32 +196,31 @@ class Simulation(eqx.Module):
         return sim.rebuild_neighbors().initialized()
 
     # -- neighbour allocation -------------------------------------------------
-    def rebuild_neighbors(self, *, headroom: float = 1.5) -> Simulation:
-        """Build the neighbour list now, growing capacities until nothing overflows.
+    def rebuild_neighbors(self, *, headroom: float = HEADROOM) -> Simulation:
+        """Build the neighbour lists now, sized to what they hold plus ``headroom``.
 
-        Contact history is carried over (keyed by particle pair).
+        Contact history is carried over (keyed by the pair).
         """
-        from ._neighbors import remap_history
-
+        st, walls = self.state, self.params.walls
         cfg = self.system.neighbors
-        st = self.state
+        wall_pos = walls.position(st.time)
         while True:
-            nbrs = _build_jit(st.pos, st.radius, st.body, cfg)
+            nbrs = _build_jit(st.pos, st.radius, st.body, cfg, wall_pos, walls.normal)
             if not bool(nbrs.overflow):
                 break
             cfg = grow(cfg, nbrs, headroom)
-        # Headroom, so that the step rarely needs to reallocate (a recompile).
-        want = max(cfg.capacity, int(math.ceil(int(nbrs.max_count) * headroom)) + 2)
-        if want != cfg.capacity:
-            cfg = dataclasses.replace(cfg, capacity=want)
-            nbrs = _build_jit(st.pos, st.radius, st.body, cfg)
+        sized = fit(cfg, nbrs, headroom)
+        if sized != cfg:
+            cfg = sized
+            nbrs = _build_jit(st.pos, st.radius, st.body, cfg, wall_pos, walls.normal)
         nbrs = eqx.tree_at(lambda s: s.n_builds, nbrs, st.nbrs.n_builds + 1)
-        pairs = remap_history(st.nbrs.idx, nbrs.idx, st.contacts.pairs)
-        n_walls = self.params.walls.count
-        walls_hist = st.contacts.walls
-        if walls_hist.twist.shape[0] != n_walls:
-            walls_hist = initial_history(st.n, 1, n_walls, st.pos.dtype).walls
-        contacts = type(st.contacts)(pairs=pairs, walls=walls_hist)
+        old_walls = st.contacts.walls
+        if st.nbrs.ref_wall.shape[0] != walls.count:  # wall set changed: no wall history
+            old_walls = jax.tree.map(jnp.zeros_like, old_walls)
+        pairs, wall_hist = nb.remap_history(
+            st.nbrs, nbrs, st.contacts.pairs, old_walls, walls.count
+        )
+        contacts = type(st.contacts)(pairs=pairs, walls=wall_hist)
         state = dataclasses.replace(st, nbrs=nbrs, contacts=contacts)
         system = dataclasses.replace(self.system, neighbors=cfg)
         return dataclasses.replace(self, state=state, system=system)
@@ -251,25 +253,47 @@ class Simulation(eqx.Module):
         )
 
 
-def grow(cfg: NeighborConfig, nbrs, headroom: float = 1.5) -> NeighborConfig:
-    """A config whose capacities fit the counts seen in ``nbrs`` with headroom."""
-    capacity = max(cfg.capacity, int(math.ceil(int(nbrs.max_count) * headroom)) + 2)
-    cell_capacity = cfg.cell_capacity
-    if int(nbrs.max_occupancy) > cfg.cell_capacity:
-        cell_capacity = int(math.ceil(int(nbrs.max_occupancy) * headroom)) + 1
-    if capacity == cfg.capacity and cell_capacity == cfg.cell_capacity:
-        capacity = 2 * cfg.capacity  # counts were clipped by a cell overflow
-    return dataclasses.replace(cfg, capacity=capacity, cell_capacity=cell_capacity)
+def _room(count, headroom, extra):
+    return int(math.ceil(int(count) * headroom)) + extra
+
+
+def fit(cfg: NeighborConfig, nbrs, headroom: float = HEADROOM) -> NeighborConfig:
+    """Capacities sized to the counts of ``nbrs`` plus headroom (shrinks or grows)."""
+    return dataclasses.replace(
+        cfg,
+        capacity=_room(nbrs.max_count, headroom, 2),
+        pair_capacity=_room(nbrs.n_pairs, headroom, 64),
+        wall_capacity=_room(nbrs.n_wall_pairs, headroom, 16),
+        cell_capacity=max(cfg.cell_capacity, _room(nbrs.max_occupancy, 1.0, 1)),
+    )
+
+
+def grow(cfg: NeighborConfig, nbrs, headroom: float = HEADROOM) -> NeighborConfig:
+    """Capacities at least those of ``cfg``, enough for the counts seen in ``nbrs``.
+
+    When a cell overflowed the counts themselves may be low, so the
+    per-particle and pair capacities are doubled too.
+    """
+    sized = fit(cfg, nbrs, headroom)
+    cell_overflow = int(nbrs.max_occupancy) > cfg.cell_capacity
+    factor = 2 if cell_overflow else 1
+    return dataclasses.replace(
+        cfg,
+        capacity=max(cfg.capacity * factor, sized.capacity),
+        pair_capacity=max(cfg.pair_capacity * factor, sized.pair_capacity),
+        wall_capacity=max(cfg.wall_capacity, sized.wall_capacity),
+        cell_capacity=max(cfg.cell_capacity, sized.cell_capacity),
+    )
 
 
 def resize_state(state: State, cfg: NeighborConfig) -> State:
-    """Grow the state's slot axis to ``cfg.capacity`` (history kept)."""
-    nbrs, pairs = resize(state.nbrs, state.contacts.pairs, cfg.capacity)
-    contacts = type(state.contacts)(pairs=pairs, walls=state.contacts.walls)
+    """Grow the state's lists to the capacities of ``cfg`` (history kept)."""
+    nbrs, pairs, walls = nb.resize(state.nbrs, state.contacts.pairs, state.contacts.walls, cfg)
+    contacts = type(state.contacts)(pairs=pairs, walls=walls)
     return dataclasses.replace(state, nbrs=nbrs, contacts=contacts)
 
 
-_build_jit = jax.jit(build, static_argnums=3)
+_build_jit = jax.jit(nb.build, static_argnums=3)
 _step_jit = jax.jit(step)
 
 
