@@ -17,6 +17,7 @@ from __future__ import annotations
 from typing import Literal, NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jax import Array
 
@@ -156,13 +157,18 @@ def contact_law(
     f_n_mag = mat.k_n * x - c_n * u_dot_n  # > 0 is repulsive (along -n_hat on p)
     if model.clip_attractive:
         f_n_mag = jnp.maximum(f_n_mag, 0.0)
-    f_n = n_hat * (-f_n_mag)
-    f_n_abs = jnp.abs(f_n_mag)
 
     # Tangential spring with history, carried with the contact.
     spin_angle = dt * V.dot(geom.w_mean, n_hat)
     slip = V.project_tangent(_carry(hist.slip, n_hat, spin_angle) + u_t * dt, n_hat)
     c_t = damping_factor(mat.e_t) * jnp.sqrt(mat.k_t / mat.k_n) * sqrt_km
+    # Stage boundary: XLA would otherwise fuse (and so recompute) everything
+    # above into each of the many outputs below; materialising is far cheaper.
+    slip, u_t, f_n_mag, c_n, c_t, spin_angle = jax.lax.optimization_barrier(
+        (slip, u_t, f_n_mag, c_n, c_t, spin_angle)
+    )
+    f_n = n_hat * (-f_n_mag)
+    f_n_abs = jnp.abs(f_n_mag)
     cap = mat.mu_s * f_n_abs
     if model.friction == "cundall":
         f_t, slip = _slider(slip, mat.k_t, u_t * c_t, cap)

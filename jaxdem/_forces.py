@@ -72,6 +72,7 @@ def pair_forces(
         r_eff=s_lo * s_hi / (s_lo + s_hi),
         mass=m_lo * m_hi / (m_lo + m_hi),
     )
+    geom, l_lo, l_hi = jax.lax.optimization_barrier((geom, l_lo, l_hi))
     force, f_t, moment, hist = contact_law(model, mat, dt, geom, hist)
     # Materialise the law's results once; without the barrier XLA fuses the
     # whole law into every consumer below and evaluates it many times over.

@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from . import _vec as V
 from ._contact import ContactHistory
 from ._vec import V3
 
@@ -149,29 +150,31 @@ def needs_rebuild(pos: Array, wall_pos: Array, nbrs: NeighborList, cfg: Neighbor
 
 
 def _compact(cand, mask, n, capacity):
-    """Keep the masked candidates of each column, sorted, in ``capacity`` slots."""
-    keyed = jnp.where(mask, cand, n)
+    """Keep the masked candidates of each column in ``capacity`` slots (in order).
+
+    A cumulative count gives each kept candidate its slot; candidates beyond
+    the capacity are dropped here but counted, so the caller sees overflow.
+    """
     count = jnp.sum(mask, axis=0)
-    width = keyed.shape[0]
-    if width < capacity:
-        keyed = jnp.concatenate([keyed, jnp.full((capacity - width, n), n, keyed.dtype)])
-    idx = -jax.lax.top_k(-keyed.T, capacity)[0].T
-    return idx.astype(jnp.int32), jnp.max(count, initial=0)
+    slot = jnp.cumsum(mask, axis=0, dtype=jnp.int32) - 1
+    flat = jnp.where(mask & (slot < capacity), slot * n + jnp.arange(n)[None, :], capacity * n)
+    idx = (
+        jnp.full((capacity * n,), n, jnp.int32)
+        .at[flat.reshape(-1)]
+        .set(cand.reshape(-1).astype(jnp.int32), mode="drop")
+    )
+    return idx.reshape(capacity, n), jnp.max(count, initial=0)
 
 
 def _pair_mask(pos_t, radius, body, cand, cfg):
-    """Which candidates ``cand`` (C, N) are real neighbours of each column's particle."""
+    """Which candidates ``cand`` (C, N) are neighbours ``j > p`` of their column's particle."""
     n = radius.shape[0]
     safe = jnp.minimum(cand, n - 1)
-    d = displacement(pos_t[:, safe], pos_t[:, None, :], cfg)
+    p = V3(*(c[None, :] for c in pos_t))
+    d = displacement(V3(*(c[safe] for c in pos_t)), p, cfg)
     reach = radius[None, :] + radius[safe] + cfg.skin
     own = jnp.arange(n)[None, :]
-    return (
-        (cand < n)
-        & (cand > own)
-        & (body[safe] != body[None, :])
-        & (jnp.sum(d * d, axis=0) < reach**2)
-    )
+    return (cand < n) & (cand > own) & (body[safe] != body[None, :]) & (V.norm_sq(d) < reach**2)
 
 
 def _cell_keys(cells, cfg: NeighborConfig):

@@ -22,6 +22,20 @@ class Scenario(abc.ABC):
     def add_arguments(parser: argparse.ArgumentParser) -> None:
         """Options of this scenario for ``jaxdem run NAME``."""
 
+    def settings(self, **overrides) -> dict:
+        """The scenario's default settings (its command-line defaults) with ``overrides``."""
+        parser = argparse.ArgumentParser(add_help=False)
+        self.add_arguments(parser)
+        settings = vars(parser.parse_args([]))
+        unknown = set(overrides) - set(settings) - {"dtype"}
+        if unknown:
+            raise ValueError(
+                f"scenario {self.name!r} has no setting(s) {sorted(unknown)}; "
+                f"its settings are {sorted(settings)}."
+            )
+        settings.update(overrides)
+        return settings
+
     @abc.abstractmethod
     def build(self, settings: dict):
         """The initial :class:`jaxdem.Simulation` for the settings."""

@@ -65,6 +65,7 @@ def run_scenario(
         writer = Output(directory, resume=True, vtk=vtk, attrs=attrs_of(name, settings, save_every))
     else:
         directory = Path(out if out is not None else f"out-{name}")
+        settings = scenario.settings(**{k: v for k, v in settings.items() if v is not None})
         _io.prepare_output_dir(directory, overwrite=overwrite)  # fail before any work
         sim = scenario.build(settings)
         total = settings["steps"]

@@ -1,0 +1,178 @@
+"""Box-filling benchmark: the settled 6400-sphere state of the peers (seed Sect. 3.3).
+
+Starts from ``peers/boxfill/liggghts/states/a_spheres_s2.dump`` (the state
+LIGGGHTS and Yade were timed on), with the parameters of
+``shared/docs/benchmarks.md``: open box 10 cm x 10 cm, r = 0.25 cm,
+rho = 2700 kg/m^3, lunar gravity, k_n = 2.827e5 N/m, k_t = 2/7 k_n,
+e_n = 0.5, mu_s = 0.5, dt = 2.5e-6 s, skin 0.5 mm.
+
+Reports the JSON contract with ``us_per_particle_step`` (wall), the same in
+process CPU time, ``n_contacts``, ``compile_s`` and the share of step time in
+neighbour search, contact forces and integration. ``--vs-liggghts`` runs the
+peer on the same state in the same run (wall time against wall time,
+LIGGGHTS on one process).
+
+    python benchmarks/box_fill.py [--quick] [--steps 2000] [--vs-liggghts]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+import time
+
+from _common import (
+    apply_dtype,
+    base_argparser,
+    boxfill_state_path,
+    device_kind,
+    emit,
+    liggghts_or_absent,
+    peak_rss_mb,
+    read_liggghts_dump,
+)
+
+R, RHO, G, KN, DT, SKIN = 0.0025, 2700.0, 1.62, 2.827e5, 2.5e-6, 0.0005
+
+
+def build_sim(case: str, dtype):
+    import jaxdem as jd
+
+    state = read_liggghts_dump(boxfill_state_path(case))
+    mat = jd.Material(k_n=KN, e_n=0.5, mu_s=0.5)
+    return jd.Simulation.create(
+        state["positions"],
+        R,
+        density=RHO,
+        velocities=state["velocities"],
+        material=mat,
+        walls=jd.box((0.0, 0.0, 0.0), (0.1, 0.1, 1.0), mat),
+        gravity=(0.0, 0.0, -G),
+        dt=DT,
+        skin=SKIN,
+        dtype=dtype,
+    )
+
+
+def _timed(fn, repeats):
+    import jax
+
+    wall, cpu = [], []
+    for _ in range(repeats):
+        t, c = time.perf_counter(), time.process_time()
+        jax.block_until_ready(fn())
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return statistics.median(wall), statistics.median(cpu)
+
+
+def measure(sim, steps: int, warm: int, repeats: int) -> dict:
+    import jax
+
+    from jaxdem import _neighbors as nb
+    from jaxdem._integrate import accelerations
+    from jaxdem._runner import advance
+
+    t0 = time.perf_counter()
+    sim = advance(sim, warm)
+    jax.block_until_ready(sim.state.pos)
+    compile_s = time.perf_counter() - t0  # includes the warm-up steps themselves
+    builds0 = int(sim.state.nbrs.n_builds)
+    out = advance(sim, steps)
+    jax.block_until_ready(out.state.pos)
+    if bool(out.state.nbrs.overflow):
+        raise RuntimeError("neighbour overflow during the timed run: rerun with more capacity")
+    builds = int(out.state.nbrs.n_builds) - builds0
+    step_wall, step_cpu = _timed(lambda: advance(sim, steps).state.pos, repeats)
+
+    st, pa, sy = sim.state, sim.params, sim.system
+    n_inner = max(steps // 10, 10)
+
+    @jax.jit
+    def forces_only(state):
+        def body(s, _):
+            pos = s.pos + 1e-12  # moves, so nothing is hoisted out of the loop
+            a, w, con, diag = accelerations(
+                dataclasses.replace(s, pos=pos), pa, sy, s.vel, s.spin, s.time
+            )
+            return dataclasses.replace(s, pos=pos, vel=a, spin=w, contacts=con), None
+
+        return jax.lax.scan(body, state, None, length=n_inner)[0].vel
+
+    @jax.jit
+    def rebuild(state):
+        fresh = nb.build(
+            state.pos,
+            state.radius,
+            state.body,
+            sy.neighbors,
+            pa.walls.position(state.time),
+            pa.walls.normal,
+        )
+        return nb.remap_history(
+            state.nbrs, fresh, state.contacts.pairs, state.contacts.walls, pa.walls.count
+        )
+
+    jax.block_until_ready(forces_only(st))
+    f_wall, _ = _timed(lambda: forces_only(st), repeats)
+    jax.block_until_ready(rebuild(st))
+    b_wall, _ = _timed(lambda: rebuild(st), repeats)
+    ms_step = 1e3 * step_wall / steps
+    ms_forces = 1e3 * f_wall / n_inner
+    ms_neigh = 1e3 * b_wall * builds / steps
+    n = st.n
+    return {
+        "compile_s": round(compile_s, 3),
+        "steps": steps,
+        "ms_per_step": round(ms_step, 4),
+        "us_per_particle_step": round(1e6 * step_wall / steps / n, 4),
+        "cpu_us_per_particle_step": round(1e6 * step_cpu / steps / n, 4),
+        "particle_steps_per_s": round(steps * n / step_wall, 1),
+        "n_spheres": n,
+        "n_bodies": n,
+        "n_contacts": int(out.state.diagnostics.n_pair_contacts),
+        "n_wall_contacts": int(out.state.diagnostics.n_wall_contacts),
+        "n_near_pairs": int(out.state.nbrs.n_pairs),
+        "neighbor_builds": builds,
+        "ms_per_rebuild": round(1e3 * b_wall, 3),
+        "share_contacts": round(min(ms_forces / ms_step, 1.0), 3),
+        "share_neighbors": round(min(ms_neigh / ms_step, 1.0), 3),
+        "share_integration": round(max(1.0 - (ms_forces + ms_neigh) / ms_step, 0.0), 3),
+    }
+
+
+def main():
+    parser = base_argparser("box_fill", __doc__)
+    parser.add_argument("--steps", type=int, default=None, help="timed steps (2000; quick 200)")
+    parser.add_argument("--warm", type=int, default=200, help="warm-up steps")
+    parser.add_argument("--vs-liggghts", action="store_true", help="time LIGGGHTS in the same run")
+    args = parser.parse_args()
+    dtype = apply_dtype(args.dtype)
+    steps = args.steps or (200 if args.quick else 2000)
+    repeats = 3 if args.quick else args.repeats
+    sim = build_sim("a_spheres", dtype)
+    record = {
+        "bench": "box_fill",
+        "case": "spheres",
+        "state": "s2",
+        "dtype": args.dtype,
+        "device": device_kind(),
+    }
+    record.update(measure(sim, steps, args.warm, repeats))
+    if args.vs_liggghts:
+        peer = liggghts_or_absent("a_spheres", steps=max(steps, 1000), warm=args.warm)
+        if isinstance(peer, dict):
+            record["liggghts_us_per_particle_step"] = peer["us_per_particle_step"]
+            record["liggghts_cpu_us_per_particle_step"] = peer["us_cpu"]
+            record["liggghts_contacts"] = peer["contacts"]
+            record["ratio_to_liggghts"] = round(
+                record["us_per_particle_step"] / peer["us_per_particle_step"], 3
+            )
+        else:
+            record["liggghts"] = peer
+    record["peak_rss_mb"] = round(peak_rss_mb(), 1)
+    emit(record)
+
+
+if __name__ == "__main__":
+    main()
