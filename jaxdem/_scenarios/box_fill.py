@@ -25,7 +25,7 @@ def lattice(n: int, radius: float, box: float, spacing: float, seed: int = 0):
     """``n`` positions on a jittered square lattice filling the box floor first."""
     per_side = max(int(box // spacing), 1)
     layers = math.ceil(n / per_side**2)
-    z_spacing = 0.75 * spacing
+    z_spacing = max(0.75 * spacing, 2.2 * radius)  # layers never touch
     ii, jj, kk = np.meshgrid(
         np.arange(per_side), np.arange(per_side), np.arange(layers), indexing="ij"
     )
@@ -33,7 +33,9 @@ def lattice(n: int, radius: float, box: float, spacing: float, seed: int = 0):
     pts = pts[np.lexsort((pts[:, 0], pts[:, 1], pts[:, 2]))][:n]
     xy0 = 0.5 * (box - (per_side - 1) * spacing)
     pos = np.empty((n, 3))
-    pos[:, :2] = xy0 + pts[:, :2] * spacing
+    # Odd layers are shifted by half a spacing, so no sphere balances on another.
+    shift = 0.25 * spacing * (pts[:, 2] % 2)[:, None]
+    pos[:, :2] = xy0 + pts[:, :2] * spacing + shift
     pos[:, 2] = 2.0 * radius + pts[:, 2] * z_spacing
     rng = np.random.default_rng(seed)
     pos += rng.uniform(-0.1 * radius, 0.1 * radius, pos.shape)
@@ -50,9 +52,11 @@ class BoxFill(Scenario):
         parser.add_argument(
             "--steps", type=int, default=None, help="total steps (default: --time / dt)"
         )
-        parser.add_argument("--time", type=float, default=0.25, help="simulated time [s] (0.25)")
+        parser.add_argument("--time", type=float, default=0.3, help="simulated time [s] (0.3)")
         parser.add_argument("--dt", type=float, default=None, help="time step [s] (suggested)")
-        parser.add_argument("--spacing", type=float, default=0.01, help="lattice spacing [m]")
+        parser.add_argument(
+            "--spacing", type=float, default=0.006, help="lattice spacing in x, y [m] (0.006)"
+        )
         parser.add_argument("--seed", type=int, default=0, help="lattice jitter seed")
 
     def build(self, settings):
