@@ -258,31 +258,46 @@ def _room(count, headroom, extra):
 
 
 def fit(cfg: NeighborConfig, nbrs, headroom: float = HEADROOM) -> NeighborConfig:
-    """Capacities sized to the counts of ``nbrs`` plus headroom (shrinks or grows)."""
+    """Capacities for the counts of ``nbrs`` plus headroom (shrinks or grows).
+
+    Floors sized for a dense packing (8 later neighbours and 3 pairs per
+    particle, half the particles at a wall) spare a loose initial state, such
+    as a lattice about to collapse into a pile, a string of reallocations:
+    each one recompiles the step.
+    """
+    n = nbrs.idx.shape[1]
     return dataclasses.replace(
         cfg,
-        capacity=_room(nbrs.max_count, headroom, 2),
-        pair_capacity=_room(nbrs.n_pairs, headroom, 64),
-        wall_capacity=_room(nbrs.n_wall_pairs, headroom, 16),
+        capacity=max(_room(nbrs.max_count, headroom, 2), 8),
+        pair_capacity=max(_room(nbrs.n_pairs, headroom, 64), 3 * n),
+        wall_capacity=max(_room(nbrs.n_wall_pairs, headroom, 16), n // 2 + 16),
         cell_capacity=max(cfg.cell_capacity, _room(nbrs.max_occupancy, 1.0, 1)),
     )
 
 
 def grow(cfg: NeighborConfig, nbrs, headroom: float = HEADROOM) -> NeighborConfig:
-    """Capacities at least those of ``cfg``, enough for the counts seen in ``nbrs``.
+    """Capacities at least doubled where ``nbrs`` overflowed, and enough for its counts.
 
-    When a cell overflowed the counts themselves may be low, so the
-    per-particle and pair capacities are doubled too.
+    Doubling keeps the number of reallocations (recompilations) logarithmic.
+    When a cell overflowed the other counts may be low, so the per-particle
+    and pair capacities are doubled too.
     """
     sized = fit(cfg, nbrs, headroom)
-    cell_overflow = int(nbrs.max_occupancy) > cfg.cell_capacity
-    factor = 2 if cell_overflow else 1
+    cell = int(nbrs.max_occupancy) > cfg.cell_capacity
+
+    def new(current, needed, overflowed):
+        return max(current * 2, needed) if overflowed else current
+
     return dataclasses.replace(
         cfg,
-        capacity=max(cfg.capacity * factor, sized.capacity),
-        pair_capacity=max(cfg.pair_capacity * factor, sized.pair_capacity),
-        wall_capacity=max(cfg.wall_capacity, sized.wall_capacity),
-        cell_capacity=max(cfg.cell_capacity, sized.cell_capacity),
+        capacity=new(cfg.capacity, sized.capacity, cell or int(nbrs.max_count) > cfg.capacity),
+        pair_capacity=new(
+            cfg.pair_capacity, sized.pair_capacity, cell or int(nbrs.n_pairs) > cfg.pair_capacity
+        ),
+        wall_capacity=new(
+            cfg.wall_capacity, sized.wall_capacity, int(nbrs.n_wall_pairs) > cfg.wall_capacity
+        ),
+        cell_capacity=new(cfg.cell_capacity, sized.cell_capacity, cell),
     )
 
 

@@ -80,7 +80,8 @@ class BoxFill(Scenario):
         settings["dt"] = float(dt)
         settings["k_n"] = float(sug.k_n)
         if settings.get("steps") is None:
-            settings["steps"] = int(math.ceil(settings["time"] / dt))
+            # A multiple of 10, so the ten snapshot chunks are equal (one compilation).
+            settings["steps"] = 10 * int(math.ceil(settings["time"] / dt / 10))
         return jd.Simulation.create(
             pos,
             RADIUS,
