@@ -37,6 +37,7 @@ from typing import Literal
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from . import _vec as V
@@ -192,7 +193,6 @@ def _candidates_cell(pos_t, cfg: NeighborConfig):
     cells = jnp.floor(pos_t / cfg.cell_size).astype(jnp.int32)
     keys = _cell_keys(cells, cfg)
     order = jnp.argsort(keys)
-    sorted_keys = keys[order]
     offsets = jnp.stack(
         jnp.meshgrid(*([jnp.arange(-1, 2, dtype=jnp.int32)] * 3), indexing="ij")
     ).reshape(3, 27)
@@ -200,9 +200,11 @@ def _candidates_cell(pos_t, cfg: NeighborConfig):
     # Two offsets can share a key (hash collision, small periodic grid): visit once.
     earlier = jnp.tril(jnp.ones((27, 27), bool), k=-1)
     dup = jnp.any((nkeys[:, None, :] == nkeys[None, :, :]) & earlier[:, :, None], axis=1)
-    start = jnp.searchsorted(sorted_keys, nkeys, side="left")
-    stop = jnp.searchsorted(sorted_keys, nkeys, side="right")
-    stop = jnp.where(dup, start, stop)
+    n_keys = cfg.table_size if cfg.periodic_box is None else int(np.prod(cfg.grid_shape))
+    counts = jnp.zeros((n_keys,), jnp.int32).at[keys].add(1)
+    starts = jnp.cumsum(counts) - counts  # first sorted position of each key
+    start = starts[nkeys]
+    stop = jnp.where(dup, start, start + counts[nkeys])
     occupancy = jnp.max(stop - start)
     slot = start[:, None, :] + jnp.arange(cfg.cell_capacity)[None, :, None]
     cand = jnp.where(slot < stop[:, None, :], order[jnp.minimum(slot, n - 1)], n)

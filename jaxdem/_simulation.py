@@ -186,7 +186,7 @@ class Simulation(eqx.Module):
             skin=skin,
             cell_size=2.0 * r_max + skin,
             cell_capacity=8,
-            table_size=1 << max(10, int(math.ceil(math.log2(2 * n)))),
+            table_size=1 << max(10, int(math.ceil(math.log2(8 * n)))),  # few collisions
             periodic_box=box,
             backend=neighbor_backend,
         )
@@ -271,7 +271,7 @@ def fit(cfg: NeighborConfig, nbrs, headroom: float = HEADROOM) -> NeighborConfig
         capacity=max(_room(nbrs.max_count, headroom, 2), 8),
         pair_capacity=max(_room(nbrs.n_pairs, headroom, 64), 3 * n),
         wall_capacity=max(_room(nbrs.n_wall_pairs, headroom, 16), n // 2 + 16),
-        cell_capacity=max(cfg.cell_capacity, _room(nbrs.max_occupancy, 1.0, 1)),
+        cell_capacity=max(_room(nbrs.max_occupancy, 1.0, 2), 6),
     )
 
 
