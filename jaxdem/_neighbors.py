@@ -190,7 +190,13 @@ def _cell_keys(cells, cfg: NeighborConfig):
 def _candidates_cell(pos_t, cfg: NeighborConfig):
     """``(27 M, N)`` candidate indices and the largest cell occupancy."""
     n = pos_t.shape[1]
-    cells = jnp.floor(pos_t / cfg.cell_size).astype(jnp.int32)
+    if cfg.periodic_box is None:
+        side = jnp.asarray(cfg.cell_size, pos_t.dtype)
+    else:  # cells tile the box exactly: side L / floor(L / cell_size) >= cell_size
+        side = jnp.asarray(
+            [b / g for b, g in zip(cfg.periodic_box, cfg.grid_shape, strict=True)], pos_t.dtype
+        )[:, None]
+    cells = jnp.floor(pos_t / side).astype(jnp.int32)
     keys = _cell_keys(cells, cfg)
     order = jnp.argsort(keys)
     offsets = jnp.stack(

@@ -13,7 +13,12 @@ every call rebuilds); jaxdem's step decides when to rebuild.
 
 The grid always has at least 3 cells of side >= ``cfg.cell_size`` along each
 axis, the limit below which jax-md silently falls back to all N^2 pairs (a
-too-small periodic box raises instead).
+too-small periodic box raises instead). The candidates are returned in both
+directions; ``build`` keeps the pairs ``j > p`` that pass its exact test.
+
+Cost of one rebuild (``jax.jit(build)``, jittered cubic lattice, 2 loaded CPU
+cores, median of 7): 10 ms at N = 1e3 and 150 ms at N = 1e4, about twice the
+``"cell"`` backend (5 ms, 70 ms); ``import jax_md`` itself takes ~5 s.
 
 Free space. jax-md's cell list is periodic: cell indices are taken modulo the
 grid, so a coordinate outside the grid folds back in. We *use* that fold as a

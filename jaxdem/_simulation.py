@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import equinox as eqx
 import jax
@@ -17,6 +18,7 @@ import numpy as np
 
 from . import _neighbors as nb
 from ._contact import ContactModel
+from ._errors import JaxdemWarning
 from ._integrate import accelerations, initial_history, step
 from ._material import Material
 from ._neighbors import NeighborConfig
@@ -107,6 +109,11 @@ def make_state(
     )
 
 
+def uses_below_one(e) -> bool:
+    """True when every concrete value of ``e`` is below 1 (an empty set counts as true)."""
+    return bool(np.all(np.asarray(e) < 1.0))
+
+
 class Simulation(eqx.Module):
     """A state, its parameters and its static structure, advanced together.
 
@@ -167,6 +174,16 @@ class Simulation(eqx.Module):
             vals = [np.asarray(getattr(material, name)), np.asarray(getattr(walls.material, name))]
             return bool(any(np.any(v > 0) for v in vals))
 
+        if friction == "reset" and not (
+            uses_below_one(material.e_t) and uses_below_one(walls.material.e_t)
+        ):
+            warnings.warn(
+                "friction='reset' (pkdgrav's rule) slides with F_T = min(mu_s |F_N|, C_t |u_t|): "
+                "with e_t = 1 (C_t = 0) a sliding contact feels no friction at all. Give "
+                "e_t < 1, or use friction='cundall'.",
+                JaxdemWarning,
+                stacklevel=2,
+            )
         model = ContactModel(
             friction=friction,
             rolling=uses("mu_r") if rolling is None else rolling,
