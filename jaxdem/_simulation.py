@@ -220,6 +220,9 @@ class Simulation(eqx.Module):
         """
         st, walls = self.state, self.params.walls
         cfg = self.system.neighbors
+        reach = 2.0 * float(np.max(np.asarray(st.radius))) + cfg.skin
+        if cfg.cell_size < reach:  # radii grew, or a hand-made config: never miss a pair
+            cfg = dataclasses.replace(cfg, cell_size=reach)
         wall_pos = walls.position(st.time)
         while True:
             nbrs = _build_jit(st.pos, st.radius, st.body, cfg, wall_pos, walls.normal)

@@ -20,9 +20,10 @@ __all__ = ["State", "Contacts", "Diagnostics"]
 class Contacts(eqx.Module):
     """Contact history of particle pairs and of particle-wall contacts.
 
-    pairs: history per neighbour slot, leaves ``(3, K, N)`` / ``(K, N)``; the
-        history of pair (i, j) is stored identically in the slots of i and j.
-    walls: history per (wall, particle), leaves ``(3, W, N)`` / ``(W, N)``.
+    pairs: history per entry of the pair list ``nbrs.lo``/``nbrs.hi``,
+        leaves of shape ``(P,)`` (vectors as :class:`jaxdem._vec.V3`).
+    walls: history per entry of the particle-wall list ``nbrs.wall_p``/
+        ``nbrs.wall_w``, leaves of shape ``(Q,)``.
     """
 
     pairs: ContactHistory

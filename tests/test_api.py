@@ -1,0 +1,26 @@
+"""The public API: every exported name resolves, is documented, and is listed in the docs."""
+
+from pathlib import Path
+
+import pytest
+
+import jaxdem as jd
+
+DOCS = "\n".join(p.read_text() for p in (Path(__file__).parent.parent / "docs").glob("*.md"))
+README = (Path(__file__).parent.parent / "README.md").read_text()
+
+
+@pytest.mark.parametrize("name", jd.__all__)
+def test_public_name_has_a_docstring(name):
+    obj = getattr(jd, name)
+    assert (obj.__doc__ or "").strip(), f"jaxdem.{name} has no docstring"
+
+
+@pytest.mark.parametrize("name", jd.__all__)
+def test_public_name_is_mentioned_in_the_docs(name):
+    assert name in DOCS or name in README, f"jaxdem.{name} is not documented in docs/ or README"
+
+
+def test_unknown_name_is_an_attribute_error():
+    with pytest.raises(AttributeError, match="no attribute"):
+        jd.does_not_exist  # noqa: B018
