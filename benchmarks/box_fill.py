@@ -71,19 +71,24 @@ def measure(sim, steps: int, warm: int, repeats: int) -> dict:
 
     from jaxdem import _neighbors as nb
     from jaxdem._integrate import accelerations
-    from jaxdem._runner import advance
+    from jaxdem._runner import _specialized, advance
+
+    def run_path(s, k):  # what Simulation.run executes: parameters folded in
+        return dataclasses.replace(s, state=_specialized(s, k)(s.state))
 
     t0 = time.perf_counter()
-    sim = advance(sim, warm)
+    sim = run_path(sim, warm)
     jax.block_until_ready(sim.state.pos)
     compile_s = time.perf_counter() - t0  # includes the warm-up steps themselves
     builds0 = int(sim.state.nbrs.n_builds)
-    out = advance(sim, steps)
+    out = run_path(sim, steps)
     jax.block_until_ready(out.state.pos)
     if bool(out.state.nbrs.overflow):
         raise RuntimeError("neighbour overflow during the timed run: rerun with more capacity")
     builds = int(out.state.nbrs.n_builds) - builds0
-    step_wall, step_cpu = _timed(lambda: advance(sim, steps).state.pos, repeats)
+    step_wall, step_cpu = _timed(lambda: run_path(sim, steps).state.pos, repeats)
+    jax.block_until_ready(advance(sim, steps).state.pos)
+    traced_wall, _ = _timed(lambda: advance(sim, steps).state.pos, repeats)
 
     st, pa, sy = sim.state, sim.params, sim.system
     n_inner = max(steps // 10, 10)
@@ -127,6 +132,7 @@ def measure(sim, steps: int, warm: int, repeats: int) -> dict:
         "ms_per_step": round(ms_step, 4),
         "us_per_particle_step": round(1e6 * step_wall / steps / n, 4),
         "cpu_us_per_particle_step": round(1e6 * step_cpu / steps / n, 4),
+        "traced_params_us_per_particle_step": round(1e6 * traced_wall / steps / n, 4),
         "particle_steps_per_s": round(steps * n / step_wall, 1),
         "n_spheres": n,
         "n_bodies": n,

@@ -180,6 +180,8 @@ def contact_law(
         f_t = V.where(over, sliding, trial)
         slip = V.where(over, slip * 0.0, slip)
 
+    f_t, slip = jax.lax.optimization_barrier((f_t, slip))  # next stage boundary
+
     moment = f_t * 0.0
     roll, twist = hist.roll, hist.twist
     br = mat.beta * geom.r_eff
@@ -201,6 +203,8 @@ def contact_law(
         twist = jnp.where(jnp.abs(trial) > cap_q, V.safe_div(m_q - c_q * w_tw, k_q), twist)
         moment = moment + n_hat * m_q
 
+    if model.rolling or model.twisting:
+        moment, roll, twist = jax.lax.optimization_barrier((moment, roll, twist))
     zero = f_t * 0.0
     force = V.where(touching, f_n + f_t, zero)
     f_t = V.where(touching, f_t, zero)

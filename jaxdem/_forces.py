@@ -52,16 +52,22 @@ def pair_forces(
     valid = hi < n
     i, j = jnp.minimum(lo, n - 1), jnp.minimum(hi, n - 1)
     take = lambda f, k: f.map(lambda c: c[k])  # noqa: E731
-    s_lo, s_hi = radius[i], radius[j]
-    m_lo, m_hi = cmass[i], cmass[j]
-    w_lo, w_hi = take(spin, i), take(spin, j)
-    rho = displacement(take(pos, j), take(pos, i), cfg)
+    # XLA's CPU backend does not fuse sibling outputs: every output of a fused
+    # graph recomputes the whole graph. Barriers between the stages below keep
+    # each stage small (measured: ~2x faster step).
+    gathered = (
+        radius[i], radius[j], cmass[i], cmass[j],
+        take(spin, i), take(spin, j), take(vel, j) - take(vel, i),
+        displacement(take(pos, j), take(pos, i), cfg),
+    )  # fmt: skip
+    s_lo, s_hi, m_lo, m_hi, w_lo, w_hi, dv, rho = jax.lax.optimization_barrier(gathered)
     d = V.safe_norm(rho)
     n_hat = rho * V.safe_div(1.0, d)
+    n_hat, d = jax.lax.optimization_barrier((n_hat, d))
     overlap = jnp.where(valid, s_lo + s_hi - d, 0.0)
     l_lo = V.safe_div(s_lo**2 - s_hi**2 + d**2, 2.0 * d)
     l_hi = d - l_lo
-    u = take(vel, j) - take(vel, i) + V.cross(n_hat, w_hi) * l_hi + V.cross(n_hat, w_lo) * l_lo
+    u = dv + V.cross(n_hat, w_hi) * l_hi + V.cross(n_hat, w_lo) * l_lo
     geom = ContactGeometry(
         n_hat=n_hat,
         overlap=overlap,

@@ -4,6 +4,7 @@ overlap checks, snapshots and a progress bar between chunks.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import warnings
@@ -29,6 +30,46 @@ def _advance(state, params, system, n_steps: int):
         return step(s, params, system), None
 
     return jax.lax.scan(body, state, None, length=n_steps)[0]
+
+
+_SPECIALIZED: collections.OrderedDict = collections.OrderedDict()
+_SPECIALIZED_MAX = 32
+
+
+def _params_key(params):
+    leaves, treedef = jax.tree.flatten(params)
+    arrays = [np.asarray(leaf) for leaf in leaves]
+    return treedef, tuple((a.dtype.str, a.shape, a.tobytes()) for a in arrays)
+
+
+def _specialized(sim: Simulation, n_steps: int):
+    """A compiled chunk with the run's parameters baked in as constants.
+
+    XLA folds the constant material, wall and gravity numbers into the step;
+    measured on the settled 6400-sphere box this makes the step ~2.5x faster
+    than with traced parameters. Compiled chunks are cached by the parameters'
+    values (an LRU of 32), so repeated ``run`` calls with the same parameters
+    compile once and new values compile anew, never reusing a stale result.
+    :func:`advance` keeps the parameters traced, for ``grad``, ``vmap`` and
+    sweeps.
+    """
+    key = (sim.system, n_steps, _params_key(sim.params))
+    fn = _SPECIALIZED.get(key)
+    if fn is None:
+        params, system = sim.params, sim.system
+
+        def chunk(state):
+            def body(s, _):
+                return step(s, params, system), None
+
+            return jax.lax.scan(body, state, None, length=n_steps)[0]
+
+        fn = _SPECIALIZED[key] = jax.jit(chunk)
+        while len(_SPECIALIZED) > _SPECIALIZED_MAX:
+            _SPECIALIZED.popitem(last=False)
+    else:
+        _SPECIALIZED.move_to_end(key)
+    return fn
 
 
 def advance(sim: Simulation, n_steps: int) -> Simulation:
@@ -79,7 +120,7 @@ def run(
             k = min(chunk, n_steps - done)
             start = _reset_overlap(sim)
             while True:
-                new = advance(start, k)
+                new = dataclasses.replace(start, state=_specialized(start, k)(start.state))
                 if not bool(new.state.nbrs.overflow):
                     break
                 cfg = grow(new.system.neighbors, new.state.nbrs)

@@ -28,8 +28,12 @@ from ._walls import Walls, no_walls
 
 __all__ = ["Simulation", "make_state"]
 
-# Neighbour capacities are sized to the counts found times this factor.
+# Neighbour capacities are sized to the counts found times this factor. The
+# pair list gets less: every entry is evaluated each step, so its padding
+# costs time (measured: 1.3x padding made the settled 6400-sphere step 28%
+# slower than none), while an overflow only costs one reallocation.
 HEADROOM = 1.3
+PAIR_HEADROOM = 1.1
 
 
 def _vec3(name, value, n, dtype):
@@ -289,7 +293,7 @@ def fit(cfg: NeighborConfig, nbrs, headroom: float = HEADROOM) -> NeighborConfig
     return dataclasses.replace(
         cfg,
         capacity=max(_room(nbrs.max_count, headroom, 2), 8),
-        pair_capacity=max(_room(nbrs.n_pairs, headroom, 64), 3 * n),
+        pair_capacity=max(_room(nbrs.n_pairs, PAIR_HEADROOM * headroom / HEADROOM, 64), 3 * n),
         wall_capacity=max(_room(nbrs.n_wall_pairs, headroom, 16), n // 2 + 16),
         cell_capacity=max(_room(nbrs.max_occupancy, 1.0, 2), 6),
     )
