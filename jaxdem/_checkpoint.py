@@ -17,10 +17,12 @@ import numpy as np
 
 from . import _io
 from . import _neighbors as nb
+from ._bodies import Bodies
 from ._contact import ContactModel
 from ._integrate import initial_history
 from ._material import Material
 from ._neighbors import NeighborConfig
+from ._rigid import RotationSolver
 from ._simulation import Simulation, make_state
 from ._system import Params, System
 from ._walls import Walls
@@ -50,6 +52,7 @@ def system_to_json(system: System) -> dict:
     return {
         "neighbors": dataclasses.asdict(system.neighbors),
         "model": dataclasses.asdict(system.model),
+        "rotation": dataclasses.asdict(system.rotation),
     }
 
 
@@ -57,7 +60,11 @@ def system_from_json(data: dict) -> System:
     nb = dict(data["neighbors"])
     if nb.get("periodic_box") is not None:
         nb["periodic_box"] = tuple(nb["periodic_box"])
-    return System(neighbors=NeighborConfig(**nb), model=ContactModel(**data["model"]))
+    return System(
+        neighbors=NeighborConfig(**nb),
+        model=ContactModel(**data["model"]),
+        rotation=RotationSolver(**data.get("rotation", {})),
+    )
 
 
 def save_simulation(path, sim: Simulation, attrs: dict | None = None) -> Path:
@@ -71,6 +78,7 @@ def save_simulation(path, sim: Simulation, attrs: dict | None = None) -> Path:
         "system": system_to_json(sim.system),
         "n": sim.state.n,
         "n_walls": sim.params.walls.count,
+        "n_bodies": None if sim.state.bodies is None else sim.state.bodies.count,
         "dtype": str(sim.state.pos.dtype),
         "time": float(sim.state.time),
         "step": int(sim.state.step_count),
@@ -78,8 +86,15 @@ def save_simulation(path, sim: Simulation, attrs: dict | None = None) -> Path:
     return _io.write_snapshot(path, arrays, {"jaxdem": meta, **(attrs or {})})
 
 
-def _template(n: int, n_walls: int, system: System, dtype) -> Simulation:
+def _template(n: int, n_walls: int, system: System, dtype, n_bodies=None) -> Simulation:
     state = make_state(np.arange(3 * n).reshape(n, 3), 1.0, masses=1.0, dtype=dtype)
+    if n_bodies is not None:
+        z3, z1 = jnp.zeros((n_bodies, 3), dtype), jnp.zeros((n_bodies,), dtype)
+        bodies = Bodies(
+            com=z3, vel=z3, quat=jnp.zeros((n_bodies, 4), dtype), w_body=z3, mass=z1,
+            inertia=z3, force=z3, torque=z3, offsets=jnp.zeros((n, 3), dtype),
+        )  # fmt: skip
+        state = dataclasses.replace(state, bodies=bodies)
     cfg = system.neighbors
     state = dataclasses.replace(
         state, nbrs=nb.empty(n, cfg, n_walls, dtype), contacts=initial_history(cfg, dtype)
@@ -105,7 +120,9 @@ def load_simulation(path) -> tuple[Simulation, dict]:
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise ValueError(f"{path} is not a jaxdem simulation snapshot ({FORMAT}).")
     system = system_from_json(meta["system"])
-    template = _template(meta["n"], meta["n_walls"], system, np.dtype(meta["dtype"]))
+    template = _template(
+        meta["n"], meta["n_walls"], system, np.dtype(meta["dtype"]), meta.get("n_bodies")
+    )
     out = []
     for prefix, tree in (("state", template.state), ("params", template.params)):
         flat, treedef = jax.tree_util.tree_flatten_with_path(tree)

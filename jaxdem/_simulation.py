@@ -17,11 +17,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _neighbors as nb
+from ._bodies import bodies_from_members, member_motion
 from ._contact import ContactModel
 from ._errors import JaxdemWarning
-from ._integrate import accelerations, initial_history, step
+from ._integrate import accelerations, body_forces, initial_history, step
 from ._material import Material
 from ._neighbors import NeighborConfig
+from ._rigid import RotationSolver, quat_rotate
 from ._state import Diagnostics, State
 from ._system import Params, System
 from ._walls import Walls, no_walls
@@ -151,6 +153,8 @@ class Simulation(eqx.Module):
         rolling: bool | None = None,
         twisting: bool | None = None,
         clip_attractive: bool = False,
+        body_ids=None,
+        rotation: str = "tsit5",
         dtype=None,
     ) -> Simulation:
         """Build a simulation of free spheres from arrays (SI units).
@@ -159,6 +163,13 @@ class Simulation(eqx.Module):
         ``twisting`` default to on when ``material`` (or a wall material) has a
         nonzero ``mu_r`` / ``mu_t``. ``capacity`` (neighbour slots per particle)
         is sized automatically with headroom and grows when it overflows.
+
+        ``body_ids`` ``(N,)`` (integers ``0 .. B-1``) bonds particles into rigid
+        aggregates: particles with the same id move as one body whose mass,
+        centre of mass and inertia come from its members; particles of one
+        body never touch each other, and the dashpots use the bodies' masses.
+        ``rotation`` chooses the integrator of the bodies' rotation
+        (``"tsit5"``, ``"dopri5"`` or the fixed-step ``"rk4"``).
         """
         state = make_state(
             positions,
@@ -167,8 +178,13 @@ class Simulation(eqx.Module):
             density=density,
             velocities=velocities,
             spins=spins,
+            body_ids=body_ids,
             dtype=dtype,
         )
+        if body_ids is not None:
+            if periodic_box is not None:
+                raise ValueError("aggregates (body_ids) in a periodic box are not supported yet.")
+            state = _with_bodies(state)
         walls = no_walls(material) if walls is None else walls
         dt = float(dt)
         if not dt > 0:
@@ -213,7 +229,8 @@ class Simulation(eqx.Module):
         )
         params = Params(material=material, walls=walls, gravity=gravity, dt=dt)
         params = jax.tree.map(lambda x: jnp.asarray(x, state.pos.dtype), params)
-        sim = cls(state=state, params=params, system=System(neighbors=cfg, model=model))
+        system = System(neighbors=cfg, model=model, rotation=RotationSolver(method=rotation))
+        sim = cls(state=state, params=params, system=system)
         return sim.rebuild_neighbors().initialized()
 
     # -- neighbour allocation -------------------------------------------------
@@ -252,6 +269,11 @@ class Simulation(eqx.Module):
     def initialized(self) -> Simulation:
         """Accelerations at the current positions (the history is not advanced)."""
         s = self.state
+        if s.bodies is not None:
+            f, t, _, diag = _body_forces_jit(s, self.params, self.system)
+            bodies = dataclasses.replace(s.bodies, force=f, torque=t)
+            state = dataclasses.replace(s, bodies=bodies, diagnostics=diag)
+            return dataclasses.replace(self, state=state)
         acc, ang_acc, _, diag = _accel_jit(s, self.params, self.system)
         return dataclasses.replace(
             self, state=dataclasses.replace(s, acc=acc, ang_acc=ang_acc, diagnostics=diag)
@@ -334,6 +356,26 @@ def resize_state(state: State, cfg: NeighborConfig) -> State:
 
 _build_jit = jax.jit(nb.build, static_argnums=3)
 _step_jit = jax.jit(step)
+
+
+@jax.jit
+def _body_forces_jit(state, params, system):
+    b = state.bodies
+    arm = quat_rotate(b.quat[state.body], b.offsets)
+    return body_forces(state, params, system, state.vel, state.spin, state.time, arm)
+
+
+def _with_bodies(state: State) -> State:
+    """Attach rigid bodies built from the members, and move members rigidly."""
+    bodies = bodies_from_members(
+        state.pos, state.vel, state.spin, state.mass, state.radius, state.body, state.pos.dtype
+    )
+    _, vel, spin, _ = member_motion(
+        bodies, state.body, bodies.com, bodies.vel, bodies.quat, bodies.spin()
+    )
+    return dataclasses.replace(
+        state, bodies=bodies, vel=vel, spin=spin, contact_mass=bodies.mass[state.body]
+    )
 
 
 @jax.jit

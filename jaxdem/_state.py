@@ -64,6 +64,9 @@ class State(eqx.Module):
         contacts: contact history (:class:`Contacts`).
         diagnostics: counters from the last force evaluation (contacts,
             largest overlap since the driver last reset it).
+        bodies: :class:`jaxdem._bodies.Bodies` when particles are bonded into
+            rigid aggregates (the particle fields then follow the bodies), or
+            ``None`` for free spheres.
     """
 
     pos: Array
@@ -81,6 +84,7 @@ class State(eqx.Module):
     nbrs: NeighborList
     contacts: Contacts
     diagnostics: Diagnostics
+    bodies: object = None
 
     @property
     def n(self) -> int:

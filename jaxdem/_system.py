@@ -14,6 +14,7 @@ from jax import Array
 from ._contact import ContactModel
 from ._material import Material
 from ._neighbors import NeighborConfig
+from ._rigid import RotationSolver
 from ._walls import Walls, no_walls
 
 __all__ = ["System", "Params"]
@@ -29,10 +30,12 @@ class System(eqx.Module):
     Attributes:
         neighbors: :class:`NeighborConfig` (capacity, skin, backend, box).
         model: :class:`ContactModel` (friction rule, rolling, twisting).
+        rotation: :class:`jaxdem._rigid.RotationSolver` for rigid aggregates.
     """
 
     neighbors: NeighborConfig
     model: ContactModel = ContactModel()
+    rotation: RotationSolver = RotationSolver()
 
 
 class Params(eqx.Module):
