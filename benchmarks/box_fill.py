@@ -35,12 +35,22 @@ from _common import (
 R, RHO, G, KN, DT, SKIN = 0.0025, 2700.0, 1.62, 2.827e5, 2.5e-6, 0.0005
 
 
-def build_sim(case: str, dtype):
+SHAPES = {"spheres": ("a_spheres", 1), "dumbbells": ("b_dumbbells", 2),
+          "tetrahedra": ("d_tetra", 4), "cubes": ("c_cubes", 8)}  # fmt: skip
+
+
+def build_sim(case: str, dtype, spheres_per_body: int = 1, naive: bool = False):
+    import dataclasses
+
+    import numpy as np
+
     import jaxdem as jd
 
     state = read_liggghts_dump(boxfill_state_path(case))
     mat = jd.Material(k_n=KN, e_n=0.5, mu_s=0.5)
-    return jd.Simulation.create(
+    n = state["positions"].shape[0]
+    bodies = None if spheres_per_body == 1 else np.arange(n) // spheres_per_body
+    sim = jd.Simulation.create(
         state["positions"],
         R,
         density=RHO,
@@ -50,8 +60,44 @@ def build_sim(case: str, dtype):
         gravity=(0.0, 0.0, -G),
         dt=DT,
         skin=SKIN,
+        body_ids=bodies,
         dtype=dtype,
     )
+    if naive:
+        sim = dataclasses.replace(sim, system=dataclasses.replace(sim.system, naive_reduction=True))
+    return sim
+
+
+def aggregate_ms(sim, repeats: int) -> float:
+    """Time per step of the aggregate operations alone: body sums, rotation, member motion."""
+    import dataclasses
+
+    import jax
+
+    from jaxdem._bodies import body_sums, member_motion
+    from jaxdem._rigid import rotate_bodies
+
+    st, sy = sim.state, sim.system
+    b = st.bodies
+    n_inner = 50
+
+    @jax.jit
+    def ops(bodies):
+        def body(bb, _):
+            q, w = rotate_bodies(bb.quat, bb.w_body, bb.torque, bb.inertia, DT, sy.rotation)
+            pos, vel, spin, arm = member_motion(bb, st.body, bb.com, bb.vel, q, bb.spin())
+            f, t = body_sums(pos, spin, arm, st.body, bb.count, sy.naive_reduction)
+            # every result feeds the next iteration, so nothing is dead or hoisted
+            bb = dataclasses.replace(
+                bb, com=bb.com + 1e-12 * f, quat=q, w_body=w + 1e-12 * t, vel=bb.vel + 1e-12 * f
+            )
+            return bb, None
+
+        return jax.lax.scan(body, bodies, None, length=n_inner)[0]
+
+    jax.block_until_ready(ops(b))
+    wall, _ = _timed(lambda: ops(b), repeats)
+    return 1e3 * wall / n_inner
 
 
 def _timed(fn, repeats):
@@ -152,21 +198,48 @@ def main():
     parser.add_argument("--steps", type=int, default=None, help="timed steps (2000; quick 200)")
     parser.add_argument("--warm", type=int, default=200, help="warm-up steps")
     parser.add_argument("--vs-liggghts", action="store_true", help="time LIGGGHTS in the same run")
+    parser.add_argument(
+        "--shape", choices=sorted(SHAPES), default="spheres",
+        help="free spheres or the peers' aggregates (6400 member spheres)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--reduction", choices=("segment", "naive"), default="segment",
+        help="per-aggregate sums: segment sums or the naive member search",
+    )  # fmt: skip
     args = parser.parse_args()
     dtype = apply_dtype(args.dtype)
     steps = args.steps or (200 if args.quick else 2000)
     repeats = 3 if args.quick else args.repeats
-    sim = build_sim("a_spheres", dtype)
+    case, per_body = SHAPES[args.shape]
+    sim = build_sim(case, dtype, per_body, naive=args.reduction == "naive")
     record = {
         "bench": "box_fill",
-        "case": "spheres",
+        "case": args.shape,
         "state": "s2",
         "dtype": args.dtype,
+        "reduction": args.reduction,
         "device": device_kind(),
     }
     record.update(measure(sim, steps, args.warm, repeats))
+    if per_body > 1:
+        record["n_bodies"] = sim.state.bodies.count
+        ms_agg = aggregate_ms(sim, repeats)
+        record["aggregate_ms_per_step"] = round(ms_agg, 4)
+        record["aggregate_fraction"] = round(ms_agg / record["ms_per_step"], 4)
+        spheres = measure(build_sim("a_spheres", dtype), steps, args.warm, repeats)
+        record["spheres_us_per_particle_step"] = spheres["us_per_particle_step"]
+        record["ratio_to_spheres"] = round(
+            record["us_per_particle_step"] / spheres["us_per_particle_step"], 3
+        )
+        other_naive = args.reduction != "naive"
+        alt = measure(
+            build_sim(case, dtype, per_body, naive=other_naive), max(steps // 4, 50), 50, 1
+        )
+        naive_ms = alt["ms_per_step"] if other_naive else record["ms_per_step"]
+        seg_ms = record["ms_per_step"] if other_naive else alt["ms_per_step"]
+        record["naive_over_segment"] = round(naive_ms / seg_ms, 3)
     if args.vs_liggghts:
-        peer = liggghts_or_absent("a_spheres", steps=max(steps, 1000), warm=args.warm)
+        peer = liggghts_or_absent(case, steps=max(steps, 1000), warm=args.warm)
         if isinstance(peer, dict):
             record["liggghts_us_per_particle_step"] = peer["us_per_particle_step"]
             record["liggghts_cpu_us_per_particle_step"] = peer["us_cpu"]

@@ -143,11 +143,23 @@ def member_motion(bodies: Bodies, body: Array, com, vel, quat, spin_space):
     return com[body] + arm, vel[body] + jnp.cross(w, arm), w, arm
 
 
-def body_sums(force: Array, torque: Array, arm: Array, body: Array, n_bodies: int):
-    """Net force and torque about the COM of every body (segment sums, seed Eqs. 4-9)."""
-    f = jax.ops.segment_sum(force, body, num_segments=n_bodies)
-    t = jax.ops.segment_sum(jnp.cross(arm, force) + torque, body, num_segments=n_bodies)
-    return f, t
+def body_sums(force: Array, torque: Array, arm: Array, body: Array, n_bodies: int, naive=False):
+    """Net force and torque about the COM of every body (seed Eqs. 4-9).
+
+    Segment sums over body ids. ``naive=True`` instead finds the members of
+    each body by scanning all particles, O(N x B) per step like pkdgrav's
+    original routines: it exists only for the efficiency benchmark.
+    """
+    per_particle = jnp.concatenate([force, jnp.cross(arm, force) + torque], axis=1)
+    if naive:
+
+        def one(b):
+            return jnp.sum(jnp.where((body == b)[:, None], per_particle, 0.0), axis=0)
+
+        sums = jax.lax.map(one, jnp.arange(n_bodies, dtype=body.dtype))
+    else:
+        sums = jax.ops.segment_sum(per_particle, body, num_segments=n_bodies)
+    return sums[:, :3], sums[:, 3:]
 
 
 def spin_from_momentum(bodies: Bodies, quat, ang_mom_space):

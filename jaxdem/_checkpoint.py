@@ -53,6 +53,7 @@ def system_to_json(system: System) -> dict:
         "neighbors": dataclasses.asdict(system.neighbors),
         "model": dataclasses.asdict(system.model),
         "rotation": dataclasses.asdict(system.rotation),
+        "naive_reduction": system.naive_reduction,
     }
 
 
@@ -64,6 +65,7 @@ def system_from_json(data: dict) -> System:
         neighbors=NeighborConfig(**nb),
         model=ContactModel(**data["model"]),
         rotation=RotationSolver(**data.get("rotation", {})),
+        naive_reduction=bool(data.get("naive_reduction", False)),
     )
 
 

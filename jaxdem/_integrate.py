@@ -116,7 +116,7 @@ def body_forces(state: State, params: Params, system: System, vel, spin, time, a
     force, torque, contacts, diag = contact_forces(state, params, system, vel, spin, time)
     force = force + state.mass[:, None] * params.gravity
     with jax.named_scope("body_sums"):
-        f, t = body_sums(force, torque, arm, state.body, state.bodies.count)
+        f, t = body_sums(force, torque, arm, state.body, state.bodies.count, system.naive_reduction)
     return f, t, contacts, diag
 
 

@@ -32,7 +32,8 @@ class RotationSolver(eqx.Module):
         method: ``"tsit5"`` (default) or ``"dopri5"`` (adaptive, PID
             controller), or ``"rk4"`` (one fixed step per time step).
         rtol, atol: tolerances of the adaptive methods (``atol`` in rad/s
-            for the spin and dimensionless for the quaternion).
+            for the spin and dimensionless for the quaternion); floored at
+            50 machine epsilons of the state's dtype (6e-6 in float32).
         max_steps: most internal steps per time step.
     """
 
@@ -99,7 +100,11 @@ def rotate_bodies(
         method, controller, max_steps = _RK4, diffrax.ConstantStepSize(), 1
     else:
         method = diffrax.Tsit5() if solver.method == "tsit5" else diffrax.Dopri5()
-        controller = diffrax.PIDController(rtol=solver.rtol, atol=solver.atol)
+        # Tolerances below the dtype's resolution cannot be met: floor them.
+        floor = 50.0 * float(jnp.finfo(jnp.result_type(w_body)).eps)
+        controller = diffrax.PIDController(
+            rtol=max(solver.rtol, floor), atol=max(solver.atol, floor)
+        )
         max_steps = solver.max_steps
     sol = diffrax.diffeqsolve(
         term,

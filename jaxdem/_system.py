@@ -31,11 +31,14 @@ class System(eqx.Module):
         neighbors: :class:`NeighborConfig` (capacity, skin, backend, box).
         model: :class:`ContactModel` (friction rule, rolling, twisting).
         rotation: :class:`jaxdem._rigid.RotationSolver` for rigid aggregates.
+        naive_reduction: benchmark only: find each body's members by a scan
+            over all particles (O(N x B)) instead of segment sums.
     """
 
     neighbors: NeighborConfig
     model: ContactModel = ContactModel()
     rotation: RotationSolver = RotationSolver()
+    naive_reduction: bool = eqx.field(default=False, static=True)
 
 
 class Params(eqx.Module):

@@ -134,3 +134,18 @@ def test_mixed_spheres_and_aggregates_run_under_jit_and_vmap():
 
     heights = jax.jit(jax.vmap(final_height))(jnp.array([1.62, 9.81]))
     assert heights.shape == (2,) and float(heights[0]) > float(heights[1])
+
+
+def test_naive_and_segment_reductions_agree(x64):
+    sim = _two_dumbbells()
+    naive = sim.__class__(
+        sim.state, sim.params, sim.system.__class__(
+            sim.system.neighbors, sim.system.model, sim.system.rotation, naive_reduction=True
+        ),
+    )  # fmt: skip
+    a = sim.run(4000, progress=False)
+    b = naive.run(4000, progress=False)
+    np.testing.assert_allclose(np.asarray(a.state.pos), np.asarray(b.state.pos), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(
+        np.asarray(a.state.bodies.w_body), np.asarray(b.state.bodies.w_body), rtol=1e-12, atol=1e-12
+    )
