@@ -254,6 +254,26 @@ class Simulation(eqx.Module):
         if sized != cfg:
             cfg = sized
             nbrs = _build_jit(st.pos, st.radius, st.body, cfg, wall_pos, walls.normal)
+        return self._install(nbrs, cfg)
+
+    def with_neighbor_config(self, cfg: NeighborConfig) -> Simulation:
+        """Lists rebuilt at exactly the capacities of ``cfg`` (no headroom), history kept.
+
+        Raises ``ValueError`` if they would overflow. Useful to give runs that
+        start from different states the same shapes (one compilation).
+        """
+        st, walls = self.state, self.params.walls
+        nbrs = _build_jit(st.pos, st.radius, st.body, cfg, walls.position(st.time), walls.normal)
+        if bool(nbrs.overflow):
+            raise ValueError(
+                f"neighbour capacities of {cfg} are too small for the current state; "
+                "use rebuild_neighbors() to size them automatically."
+            )
+        return self._install(nbrs, cfg)
+
+    def _install(self, nbrs, cfg: NeighborConfig) -> Simulation:
+        """Adopt freshly built lists, carrying the contact history over by pair."""
+        st, walls = self.state, self.params.walls
         nbrs = eqx.tree_at(lambda s: s.n_builds, nbrs, st.nbrs.n_builds + 1)
         old_walls = st.contacts.walls
         if st.nbrs.ref_wall.shape[0] != walls.count:  # wall set changed: no wall history

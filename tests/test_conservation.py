@@ -89,30 +89,7 @@ def with_fixed_capacities(sim, **capacities):
     """``sim`` with lists rebuilt at exactly these capacities (``create`` sizes
     them from the initial counts, which differ from seed to seed: each size
     would be a new compilation)."""
-    from jaxdem import _neighbors as nb
-
-    cfg = dataclasses.replace(sim.system.neighbors, **capacities)
-    st, walls = sim.state, sim.params.walls
-    new = _build(st.pos, st.radius, st.body, cfg, walls.position(st.time), walls.normal)
-    assert not bool(new.overflow)
-    pairs, wall_hist = nb.remap_history(
-        st.nbrs, new, st.contacts.pairs, st.contacts.walls, walls.count
-    )
-    contacts = dataclasses.replace(st.contacts, pairs=pairs, walls=wall_hist)
-    state = dataclasses.replace(st, nbrs=new, contacts=contacts)
-    system = dataclasses.replace(sim.system, neighbors=cfg)
-    return dataclasses.replace(sim, state=state, system=system)
-
-
-@functools.cache
-def _build_fn():
-    from jaxdem import _neighbors as nb
-
-    return jax.jit(nb.build, static_argnums=3)
-
-
-def _build(*args):
-    return _build_fn()(*args)
+    return sim.with_neighbor_config(dataclasses.replace(sim.system.neighbors, **capacities))
 
 
 def momentum_scales(state):

@@ -255,16 +255,7 @@ def collapsing_cluster(n_side=3, gap=0.5 * R, speed=0.3):
 def with_lists(sim, cfg):
     """``sim`` with its lists rebuilt at exactly the capacities of ``cfg`` (no
     headroom or floors, unlike ``Simulation.rebuild_neighbors``), history kept."""
-    st, walls = sim.state, sim.params.walls
-    new = _build(st.pos, st.radius, st.body, cfg, walls.position(st.time), walls.normal)
-    assert not bool(new.overflow), "cfg too small for the current state"
-    pairs, wall_hist = nb.remap_history(
-        st.nbrs, new, st.contacts.pairs, st.contacts.walls, walls.count
-    )
-    contacts = dataclasses.replace(st.contacts, pairs=pairs, walls=wall_hist)
-    state = dataclasses.replace(st, nbrs=new, contacts=contacts)
-    system = dataclasses.replace(sim.system, neighbors=cfg)
-    return dataclasses.replace(sim, state=state, system=system)
+    return sim.with_neighbor_config(cfg)
 
 
 def _collapse(sim, n_steps=1000, chunk=250):
