@@ -80,3 +80,37 @@ def test_cli_reports_bad_input_clearly(tmp_path):
     )
     assert res.returncode == 2
     assert str(out) in res.stderr and "--overwrite" in res.stderr
+
+
+@pytest.mark.parametrize("shape", ["dumbbell", "mixed"])
+def test_box_fill_with_aggregates(tmp_path, shape):
+    summary = run_scenario(
+        "box-fill", tmp_path / shape, n=120, shape=shape, steps=300, progress=False, save_every=150
+    )
+    assert summary["shape"] == shape and summary["n_spheres"] == 120
+    assert summary["n_grains"] == (60 if shape == "dumbbell" else 120 // 5 // 2 + 6 + 6 + 6 + 3)
+    arrays, _ = _io.read_snapshot(tmp_path / shape / "snap_00000300.h5")
+    pos = arrays["state/pos"]
+    assert np.all((pos[:, :2] > 0) & (pos[:, :2] < 0.1))
+
+
+def test_aggregate_cloud_has_no_overlaps_and_fits_the_box():
+    from jaxdem import _shapes
+    from jaxdem._scenarios.box_fill import BoxFill, cloud, grain_counts
+
+    assert grain_counts("mixed", 6400) == {
+        "dumbbell": 640, "diamond": 320, "tetrahedron": 320, "rod": 320, "cube": 160
+    }  # fmt: skip
+    pos, body = BoxFill.grains("rod", 200, seed=1)
+    assert pos.shape == (200, 3) and np.array_equal(np.bincount(body), np.full(50, 4))
+    r = 0.0025
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    other = body[:, None] != body[None]
+    assert d[other].min() >= 2 * r  # members of different grains never overlap
+    same = (body[:, None] == body[None]) & ~np.eye(200, dtype=bool)
+    assert np.isclose(d[same].min(), 2 * r)  # rigid rods: touching neighbours
+    assert np.all(pos[:, :2] >= r) and np.all(pos[:, :2] <= 0.1 - r) and pos[:, 2].min() >= r
+    with pytest.raises(ValueError, match="does not fit"):
+        cloud([_shapes.rod(0.02)], box=0.1)
+    with pytest.raises(ValueError, match="too small"):
+        grain_counts("cube", 7)
