@@ -13,6 +13,8 @@ peer on the same state in the same run (wall time against wall time,
 LIGGGHTS on one process).
 
     python benchmarks/box_fill.py [--quick] [--steps 2000] [--vs-liggghts]
+        [--shape spheres|dumbbells|tetrahedra|cubes] [--reduction segment|naive]
+        [--rotation tsit5|dopri5|rk4]
 """
 
 from __future__ import annotations
@@ -39,7 +41,9 @@ SHAPES = {"spheres": ("a_spheres", 1), "dumbbells": ("b_dumbbells", 2),
           "tetrahedra": ("d_tetra", 4), "cubes": ("c_cubes", 8)}  # fmt: skip
 
 
-def build_sim(case: str, dtype, spheres_per_body: int = 1, naive: bool = False):
+def build_sim(
+    case: str, dtype, spheres_per_body: int = 1, naive: bool = False, rotation: str = "tsit5"
+):
     import dataclasses
 
     import numpy as np
@@ -61,6 +65,7 @@ def build_sim(case: str, dtype, spheres_per_body: int = 1, naive: bool = False):
         dt=DT,
         skin=SKIN,
         body_ids=bodies,
+        rotation=rotation,
         dtype=dtype,
     )
     if naive:
@@ -206,18 +211,23 @@ def main():
         "--reduction", choices=("segment", "naive"), default="segment",
         help="per-aggregate sums: segment sums or the naive member search",
     )  # fmt: skip
+    parser.add_argument(
+        "--rotation", choices=("tsit5", "dopri5", "rk4"), default="tsit5",
+        help="rotation solver of the aggregates (adaptive tsit5/dopri5 or fixed-step rk4)",
+    )  # fmt: skip
     args = parser.parse_args()
     dtype = apply_dtype(args.dtype)
     steps = args.steps or (200 if args.quick else 2000)
     repeats = 3 if args.quick else args.repeats
     case, per_body = SHAPES[args.shape]
-    sim = build_sim(case, dtype, per_body, naive=args.reduction == "naive")
+    sim = build_sim(case, dtype, per_body, naive=args.reduction == "naive", rotation=args.rotation)
     record = {
         "bench": "box_fill",
         "case": args.shape,
         "state": "s2",
         "dtype": args.dtype,
         "reduction": args.reduction,
+        "rotation": args.rotation if per_body > 1 else None,
         "device": device_kind(),
     }
     record.update(measure(sim, steps, args.warm, repeats))
@@ -233,7 +243,10 @@ def main():
         )
         other_naive = args.reduction != "naive"
         alt = measure(
-            build_sim(case, dtype, per_body, naive=other_naive), max(steps // 4, 50), 50, 1
+            build_sim(case, dtype, per_body, naive=other_naive, rotation=args.rotation),
+            max(steps // 4, 50),
+            50,
+            1,
         )
         naive_ms = alt["ms_per_step"] if other_naive else record["ms_per_step"]
         seg_ms = record["ms_per_step"] if other_naive else alt["ms_per_step"]
