@@ -35,8 +35,15 @@ _EXPORTS = {
     "step": "_integrate",
     "Simulation": "_simulation",
     "make_state": "_simulation",
+    "impulse_step": "_integrate",
     "run": "_runner",
     "advance": "_runner",
+    # gravity
+    "Gravity": "_gravity",
+    "PointMasses": "_gravity",
+    "gravity_accelerations": "_gravity",
+    "gravity_potential_energy": "_gravity",
+    "G_SI": "_gravity",
     # parameters
     "suggest_parameters": "_demparams",
     "check_parameters": "_demparams",
@@ -82,7 +89,14 @@ if TYPE_CHECKING:  # for type checkers and IDEs
         suggest_parameters,
     )
     from ._errors import JaxdemWarning, OverlapError, OverlapWarning, SimulationError
-    from ._integrate import step
+    from ._gravity import (
+        G_SI,
+        Gravity,
+        PointMasses,
+        gravity_accelerations,
+        gravity_potential_energy,
+    )
+    from ._integrate import impulse_step, step
     from ._material import Material, contact_duration, damping_coefficient
     from ._neighbors import NeighborConfig, NeighborList
     from ._output import Output, resume

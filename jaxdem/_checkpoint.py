@@ -19,6 +19,7 @@ from . import _io
 from . import _neighbors as nb
 from ._bodies import Bodies
 from ._contact import ContactModel
+from ._gravity import Gravity, PointMasses
 from ._integrate import initial_history
 from ._material import Material
 from ._neighbors import NeighborConfig
@@ -54,6 +55,7 @@ def system_to_json(system: System) -> dict:
         "model": dataclasses.asdict(system.model),
         "rotation": dataclasses.asdict(system.rotation),
         "naive_reduction": system.naive_reduction,
+        "gravity": None if system.gravity is None else dataclasses.asdict(system.gravity),
     }
 
 
@@ -66,6 +68,7 @@ def system_from_json(data: dict) -> System:
         model=ContactModel(**data["model"]),
         rotation=RotationSolver(**data.get("rotation", {})),
         naive_reduction=bool(data.get("naive_reduction", False)),
+        gravity=None if data.get("gravity") is None else Gravity(**data["gravity"]),
     )
 
 
@@ -81,6 +84,7 @@ def save_simulation(path, sim: Simulation, attrs: dict | None = None) -> Path:
         "n": sim.state.n,
         "n_walls": sim.params.walls.count,
         "n_bodies": None if sim.state.bodies is None else sim.state.bodies.count,
+        "n_points": None if sim.state.points is None else sim.state.points.count,
         "dtype": str(sim.state.pos.dtype),
         "time": float(sim.state.time),
         "step": int(sim.state.step_count),
@@ -88,7 +92,9 @@ def save_simulation(path, sim: Simulation, attrs: dict | None = None) -> Path:
     return _io.write_snapshot(path, arrays, {"jaxdem": meta, **(attrs or {})})
 
 
-def _template(n: int, n_walls: int, system: System, dtype, n_bodies=None) -> Simulation:
+def _template(
+    n: int, n_walls: int, system: System, dtype, n_bodies=None, n_points=None
+) -> Simulation:
     state = make_state(np.arange(3 * n).reshape(n, 3), 1.0, masses=1.0, dtype=dtype)
     if n_bodies is not None:
         z3, z1 = jnp.zeros((n_bodies, 3), dtype), jnp.zeros((n_bodies,), dtype)
@@ -97,6 +103,10 @@ def _template(n: int, n_walls: int, system: System, dtype, n_bodies=None) -> Sim
             inertia=z3, force=z3, torque=z3, offsets=jnp.zeros((n, 3), dtype),
         )  # fmt: skip
         state = dataclasses.replace(state, bodies=bodies)
+    if n_points is not None:
+        state = dataclasses.replace(
+            state, points=PointMasses.create(np.zeros((n_points, 3)), 1.0, dtype=dtype)
+        )
     cfg = system.neighbors
     state = dataclasses.replace(
         state, nbrs=nb.empty(n, cfg, n_walls, dtype), contacts=initial_history(cfg, dtype)
@@ -123,7 +133,12 @@ def load_simulation(path) -> tuple[Simulation, dict]:
         raise ValueError(f"{path} is not a jaxdem simulation snapshot ({FORMAT}).")
     system = system_from_json(meta["system"])
     template = _template(
-        meta["n"], meta["n_walls"], system, np.dtype(meta["dtype"]), meta.get("n_bodies")
+        meta["n"],
+        meta["n_walls"],
+        system,
+        np.dtype(meta["dtype"]),
+        meta.get("n_bodies"),
+        meta.get("n_points"),
     )
     out = []
     for prefix, tree in (("state", template.state), ("params", template.params)):

@@ -12,17 +12,19 @@ import dataclasses
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax import Array
 
 from . import _neighbors as nb
 from ._bodies import body_sums, member_motion, momentum_of, spin_from_momentum
 from ._contact import ContactHistory
 from ._forces import pair_forces, wall_forces
+from ._gravity import gravity_accelerations, point_mass_accelerations, point_mass_field
 from ._rigid import quat_rotate, rotate_bodies
 from ._state import Contacts, Diagnostics, State
 from ._system import Params, System
 from ._vec import V3
 
-__all__ = ["step", "accelerations", "wrap_periodic"]
+__all__ = ["step", "impulse_step", "accelerations", "gravity_field", "wrap_periodic"]
 
 
 def wrap_periodic(pos, system: System):
@@ -44,14 +46,44 @@ def _rebuild(state: State, pos, wall_pos, params: Params, system: System):
     return fresh, Contacts(pairs=pairs, walls=walls)
 
 
-def accelerations(state: State, params: Params, system: System, vel, spin, time):
-    """Contact + wall + gravity accelerations at ``state.pos`` with the given velocities.
+def inline_field(system: System) -> bool:
+    """Whether the gravitational field is part of every step's force (``every == 1``)."""
+    return system.gravity is not None and system.gravity.every == 1
 
-    Returns ``(acc (N, 3), ang_acc (N, 3), contacts, diagnostics)``; the new
-    contact history is the one carried over one step of ``params.dt``.
+
+def gravity_field(state: State, params: Params, system: System) -> Array:
+    """Acceleration ``(N, 3)`` from self-gravity and point masses at ``state.pos``."""
+    acc = jnp.zeros_like(state.pos)
+    g = system.gravity
+    if g is None:
+        return acc
+    with jax.named_scope("gravity"):
+        if g.self_gravity:
+            acc = acc + gravity_accelerations(
+                state.pos, state.mass, params.softening, G=params.G, method=g.method,
+                block=g.block,
+            )  # fmt: skip
+        if state.points is not None:
+            acc = acc + point_mass_field(state.pos, state.points, params.G, params.softening)
+    return acc
+
+
+def _points_acc(state: State, params: Params):
+    return point_mass_accelerations(state.points, state.pos, state.mass, params.G, params.softening)
+
+
+def accelerations(state: State, params: Params, system: System, vel, spin, time, field=None):
+    """Contact + wall + uniform gravity (+ ``field``) accelerations at ``state.pos``.
+
+    ``field`` ``(N, 3)`` is the self-gravity and point-mass acceleration when
+    it is part of the step (:func:`gravity_field`). Returns ``(acc (N, 3),
+    ang_acc (N, 3), contacts, diagnostics)``; the new contact history is the
+    one carried over one step of ``params.dt``.
     """
     force, torque, contacts, diag = contact_forces(state, params, system, vel, spin, time)
     acc = force / state.mass[:, None] + params.gravity
+    if field is not None:
+        acc = acc + field
     return acc, torque / state.inertia[:, None], contacts, diag
 
 
@@ -111,16 +143,18 @@ def _neighbors_stage(state: State, pos, time, params: Params, system: System):
     return dataclasses.replace(state, pos=pos, nbrs=nbrs, contacts=contacts)
 
 
-def body_forces(state: State, params: Params, system: System, vel, spin, time, arm):
-    """Net force (gravity included) and torque about the COM of every body."""
+def body_forces(state: State, params: Params, system: System, vel, spin, time, arm, field=None):
+    """Net force (gravity, and ``field`` if given, included) and torque about every COM."""
     force, torque, contacts, diag = contact_forces(state, params, system, vel, spin, time)
-    force = force + state.mass[:, None] * params.gravity
+    force = force + state.mass[:, None] * (
+        params.gravity if field is None else params.gravity + field
+    )
     with jax.named_scope("body_sums"):
         f, t = body_sums(force, torque, arm, state.body, state.bodies.count, system.naive_reduction)
     return f, t, contacts, diag
 
 
-def _step_bodies(state: State, params: Params, system: System) -> State:
+def _step_bodies(state: State, params: Params, system: System, field_step) -> State:
     """Kick-drift-kick of rigid bodies; rotation split kick-rotate-kick (see ``_bodies``)."""
     b = state.bodies
     dt = params.dt
@@ -145,7 +179,10 @@ def _step_bodies(state: State, params: Params, system: System) -> State:
         b, state.body, com, vel_half + half * b.force * inv_m, quat, spin_pred
     )
     moved = _neighbors_stage(state, pos, time, params, system)
-    force, torque, contacts, diag = body_forces(moved, params, system, v_pred, w_pred, time, arm)
+    moved, field = field_step(moved)
+    force, torque, contacts, diag = body_forces(
+        moved, params, system, v_pred, w_pred, time, arm, field
+    )
     with jax.named_scope("kick"):
         vel = vel_half + half * force * inv_m
         w_body = spin_from_momentum(b, quat, momentum_of(b, quat, w_rot) + half * torque)
@@ -167,6 +204,61 @@ def _step_bodies(state: State, params: Params, system: System) -> State:
     )
 
 
+def _step(state: State, params: Params, system: System, inline: bool) -> State:
+    """One step; the gravitational field and point masses are part of it if ``inline``."""
+    dt = params.dt
+    half = 0.5 * dt
+    points = state.points
+    if inline and points is not None:
+        with jax.named_scope("points"):
+            vel_p = points.vel + half * points.acc
+            points = dataclasses.replace(points, pos=points.pos + dt * vel_p, vel=vel_p)
+
+    def field_step(moved):
+        """The moved state with the points advanced, and the field at its positions."""
+        if not inline:
+            return moved, None
+        moved = dataclasses.replace(moved, points=points)
+        field = gravity_field(moved, params, system)
+        return dataclasses.replace(moved, field_acc=field), field
+
+    if state.bodies is not None:
+        new = _step_bodies(state, params, system, field_step)
+    else:
+        with jax.named_scope("kick_drift"):
+            vel_half = state.vel + half * state.acc
+            spin_half = state.spin + half * state.ang_acc
+            pos = wrap_periodic(state.pos + dt * vel_half, system)
+            time = state.time + dt
+        moved = _neighbors_stage(state, pos, time, params, system)
+        moved, field = field_step(moved)
+        vel_pred = vel_half + half * state.acc
+        spin_pred = spin_half + half * state.ang_acc
+        acc, ang_acc, contacts, diag = accelerations(
+            moved, params, system, vel_pred, spin_pred, time, field
+        )
+        with jax.named_scope("kick"):
+            vel = vel_half + half * acc
+            spin = spin_half + half * ang_acc
+        new = dataclasses.replace(
+            moved,
+            vel=vel,
+            spin=spin,
+            acc=acc,
+            ang_acc=ang_acc,
+            time=time,
+            step_count=state.step_count + 1,
+            contacts=contacts,
+            diagnostics=diag,
+        )
+    if inline and points is not None:
+        with jax.named_scope("points"):
+            acc_p = _points_acc(new, params)
+            pts = dataclasses.replace(points, vel=points.vel + half * acc_p, acc=acc_p)
+        new = dataclasses.replace(new, points=pts)
+    return new
+
+
 def step(state: State, params: Params, system: System) -> State:
     """Advance the system by one time step ``params.dt``.
 
@@ -174,35 +266,83 @@ def step(state: State, params: Params, system: System) -> State:
     new positions with predicted velocities ``v_{1/2} + dt/2 a`` (Schwartz et
     al. 2012) and spins; ``v = v_{1/2} + dt/2 a_new``. The neighbour list is
     rebuilt (and the contact history remapped) only when the skin criterion
-    requires it.
+    requires it. Self-gravity and point masses (``system.gravity``) are part
+    of the force; with ``Gravity(every=k > 1)`` advance with
+    :func:`impulse_step` (``k`` steps at once) instead.
     """
-    if state.bodies is not None:
-        return _step_bodies(state, params, system)
-    dt = params.dt
-    half = 0.5 * dt
-    with jax.named_scope("kick_drift"):
-        vel_half = state.vel + half * state.acc
-        spin_half = state.spin + half * state.ang_acc
-        pos = wrap_periodic(state.pos + dt * vel_half, system)
-        time = state.time + dt
-    moved = _neighbors_stage(state, pos, time, params, system)
-    acc, ang_acc, contacts, diag = accelerations(
-        moved, params, system, vel_half + half * state.acc, spin_half + half * state.ang_acc, time
-    )
-    with jax.named_scope("kick"):
-        vel = vel_half + half * acc
-        spin = spin_half + half * ang_acc
-    return dataclasses.replace(
-        moved,
-        vel=vel,
-        spin=spin,
-        acc=acc,
-        ang_acc=ang_acc,
-        time=time,
-        step_count=state.step_count + 1,
-        contacts=contacts,
-        diagnostics=diag,
-    )
+    if system.gravity is not None and system.gravity.every > 1:
+        raise ValueError(
+            f"Gravity(every={system.gravity.every}) kicks with the field every "
+            f"{system.gravity.every} steps: advance with jaxdem.impulse_step (that many steps "
+            "at once), jaxdem.advance or Simulation.run, not one step at a time."
+        )
+    return _step(state, params, system, inline_field(system))
+
+
+def field_kick(state: State, field: Array, h) -> State:
+    """Kick velocities (and the bodies' angular momenta) by ``h`` times the field.
+
+    Particles get ``v += h a``; bodies get ``h`` times the segment sums of
+    ``m_i a_i`` and of the torques ``(r_i - r_A) x m_i a_i``; point masses get
+    ``h`` times their stored acceleration.
+    """
+    b = state.bodies
+    if b is None:
+        state = dataclasses.replace(state, vel=state.vel + h * field)
+    else:
+        arm = quat_rotate(b.quat[state.body], b.offsets)
+        f, t = body_sums(
+            state.mass[:, None] * field, jnp.zeros_like(field), arm, state.body, b.count
+        )
+        vel = b.vel + h * f / b.mass[:, None]
+        w_body = spin_from_momentum(b, b.quat, momentum_of(b, b.quat, b.w_body) + h * t)
+        _, v_i, w_i, _ = member_motion(
+            b, state.body, b.com, vel, b.quat, quat_rotate(b.quat, w_body)
+        )
+        bodies = dataclasses.replace(b, vel=vel, w_body=w_body)
+        state = dataclasses.replace(state, vel=v_i, spin=w_i, bodies=bodies)
+    if state.points is not None:
+        pts = state.points
+        state = dataclasses.replace(
+            state, points=dataclasses.replace(pts, vel=pts.vel + h * pts.acc)
+        )
+    return state
+
+
+def impulse_step(state: State, params: Params, system: System) -> State:
+    """``k = system.gravity.every`` steps of impulse multiple time stepping (r-RESPA).
+
+    Half a kick ``k dt / 2`` with the stored field, ``k`` contact steps (the
+    contacts, walls and uniform gravity on the step ``dt``), the field at the
+    new positions, half a kick. Point masses feel only gravity: they drift
+    ``k dt`` at once. With ``every == 1`` this is plain :func:`step`.
+    """
+    g = system.gravity
+    if g is None or g.every == 1:
+        return _step(state, params, system, inline=g is not None)
+    return _impulse(state, params, system, g.every)
+
+
+def _impulse(state: State, params: Params, system: System, k: int) -> State:
+    h = 0.5 * k * params.dt
+    state = field_kick(state, state.field_acc, h)
+
+    def body(s, _):
+        return _step(s, params, system, inline=False), None
+
+    state = jax.lax.scan(body, state, None, length=k)[0]
+    if state.points is not None:
+        pts = state.points
+        state = dataclasses.replace(
+            state, points=dataclasses.replace(pts, pos=pts.pos + k * params.dt * pts.vel)
+        )
+    field = gravity_field(state, params, system)
+    state = dataclasses.replace(state, field_acc=field)
+    if state.points is not None:
+        state = dataclasses.replace(
+            state, points=dataclasses.replace(state.points, acc=_points_acc(state, params))
+        )
+    return field_kick(state, field, h)
 
 
 def initial_history(cfg, dtype) -> Contacts:

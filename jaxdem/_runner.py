@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._errors import OverlapError, OverlapWarning, SimulationError
-from ._integrate import step
+from ._integrate import impulse_step
 from ._simulation import Simulation, grow, resize_state
 
 __all__ = ["run", "advance"]
@@ -24,12 +24,30 @@ OVERLAP_WARN = 0.03
 OVERLAP_FATAL = 0.5
 
 
+def _every(system) -> int:
+    """Steps per scanned unit: ``Gravity.every`` (impulse time stepping), else 1."""
+    return 1 if system.gravity is None else system.gravity.every
+
+
+def _check_multiple(n_steps: int, system, what: str = "n_steps") -> None:
+    k = _every(system)
+    if n_steps % k:
+        raise ValueError(
+            f"{what} ({n_steps}) must be a multiple of Gravity(every={k}): the field kicks "
+            f"every {k} steps."
+        )
+
+
+def _scan(state, params, system, n_steps: int):
+    def body(s, _):
+        return impulse_step(s, params, system), None
+
+    return jax.lax.scan(body, state, None, length=n_steps // _every(system))[0]
+
+
 @functools.partial(jax.jit, static_argnums=3)
 def _advance(state, params, system, n_steps: int):
-    def body(s, _):
-        return step(s, params, system), None
-
-    return jax.lax.scan(body, state, None, length=n_steps)[0]
+    return _scan(state, params, system, n_steps)
 
 
 _SPECIALIZED: collections.OrderedDict = collections.OrderedDict()
@@ -59,10 +77,7 @@ def _specialized(sim: Simulation, n_steps: int):
         params, system = sim.params, sim.system
 
         def chunk(state):
-            def body(s, _):
-                return step(s, params, system), None
-
-            return jax.lax.scan(body, state, None, length=n_steps)[0]
+            return _scan(state, params, system, n_steps)
 
         fn = _SPECIALIZED[key] = jax.jit(chunk)
         while len(_SPECIALIZED) > _SPECIALIZED_MAX:
@@ -76,7 +91,9 @@ def advance(sim: Simulation, n_steps: int) -> Simulation:
     """``n_steps`` steps in one compiled scan, *without* overflow handling.
 
     Pure and differentiable; the caller must check ``state.nbrs.overflow``.
+    With ``Gravity(every=k)``, ``n_steps`` must be a multiple of ``k``.
     """
+    _check_multiple(n_steps, sim.system)
     return dataclasses.replace(sim, state=_advance(sim.state, sim.params, sim.system, n_steps))
 
 
@@ -109,9 +126,12 @@ def run(
         raise ValueError(f"n_steps must be >= 0, got {n_steps}.")
     if save_every is not None and save_every <= 0:
         raise ValueError(f"save_every must be a positive number of steps, got {save_every}.")
-    chunk = int(chunk or save_every or min(max(n_steps, 1), 1000))
+    k = _every(sim.system)
+    _check_multiple(n_steps, sim.system)
+    chunk = int(chunk or save_every or min(max(n_steps, 1), k * max(1000 // k, 1)))
     if save_every is not None and save_every % chunk:
         raise ValueError(f"save_every ({save_every}) must be a multiple of chunk ({chunk}).")
+    _check_multiple(chunk, sim.system, "chunk")
     bar = _progress(n_steps, progress)
     warned = False
     done = 0

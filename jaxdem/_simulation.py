@@ -20,7 +20,15 @@ from . import _neighbors as nb
 from ._bodies import bodies_from_members, member_motion
 from ._contact import ContactModel
 from ._errors import JaxdemWarning
-from ._integrate import accelerations, body_forces, initial_history, step
+from ._gravity import G_SI, Gravity, PointMasses, point_mass_accelerations
+from ._integrate import (
+    accelerations,
+    body_forces,
+    gravity_field,
+    impulse_step,
+    initial_history,
+    inline_field,
+)
 from ._material import Material
 from ._neighbors import NeighborConfig
 from ._rigid import RotationSolver, quat_rotate
@@ -103,6 +111,7 @@ def make_state(
         inertia=jnp.asarray((0.4 * mass * radius.astype(np.float64) ** 2).astype(dtype)),
         body=jnp.asarray(body),
         contact_mass=jnp.asarray(mass.astype(dtype)),
+        field_acc=jnp.asarray(zero3),
         time=jnp.asarray(0.0, dtype),
         step_count=jnp.asarray(0, jnp.int32),
         nbrs=nb.empty(n, placeholder, 0, dtype),  # sized by Simulation.create
@@ -155,6 +164,10 @@ class Simulation(eqx.Module):
         clip_attractive: bool = False,
         body_ids=None,
         rotation: str = "tsit5",
+        self_gravity=None,
+        G: float = G_SI,
+        softening: float = 0.0,
+        point_masses: PointMasses | None = None,
         dtype=None,
     ) -> Simulation:
         """Build a simulation of free spheres from arrays (SI units).
@@ -170,6 +183,12 @@ class Simulation(eqx.Module):
         body never touch each other, and the dashpots use the bodies' masses.
         ``rotation`` chooses the integrator of the bodies' rotation
         (``"tsit5"``, ``"dopri5"`` or the fixed-step ``"rk4"``).
+
+        ``self_gravity`` turns on mutual gravity: ``True`` (direct sum every
+        step), a method name, or a :class:`jaxdem.Gravity` (method, and
+        ``every=k`` for multiple time stepping), with constant ``G`` (SI by
+        default) and Plummer ``softening`` [m]. ``point_masses``
+        (:class:`jaxdem.PointMasses`) adds external attractors.
         """
         state = make_state(
             positions,
@@ -227,9 +246,20 @@ class Simulation(eqx.Module):
             periodic_box=box,
             backend=neighbor_backend,
         )
-        params = Params(material=material, walls=walls, gravity=gravity, dt=dt)
+        grav = _gravity_config(self_gravity, point_masses)
+        if grav is not None and not softening >= 0:
+            raise ValueError(f"softening must be >= 0 [m], got {softening}.")
+        if point_masses is not None:
+            state = dataclasses.replace(
+                state, points=jax.tree.map(lambda x: jnp.asarray(x, state.pos.dtype), point_masses)
+            )
+        params = Params(
+            material=material, walls=walls, gravity=gravity, dt=dt, G=G, softening=softening
+        )
         params = jax.tree.map(lambda x: jnp.asarray(x, state.pos.dtype), params)
-        system = System(neighbors=cfg, model=model, rotation=RotationSolver(method=rotation))
+        system = System(
+            neighbors=cfg, model=model, rotation=RotationSolver(method=rotation), gravity=grav
+        )
         sim = cls(state=state, params=params, system=system)
         return sim.rebuild_neighbors().initialized()
 
@@ -288,19 +318,11 @@ class Simulation(eqx.Module):
 
     def initialized(self) -> Simulation:
         """Accelerations at the current positions (the history is not advanced)."""
-        s = self.state
-        if s.bodies is not None:
-            f, t, _, diag = _body_forces_jit(s, self.params, self.system)
-            bodies = dataclasses.replace(s.bodies, force=f, torque=t)
-            state = dataclasses.replace(s, bodies=bodies, diagnostics=diag)
-            return dataclasses.replace(self, state=state)
-        acc, ang_acc, _, diag = _accel_jit(s, self.params, self.system)
-        return dataclasses.replace(
-            self, state=dataclasses.replace(s, acc=acc, ang_acc=ang_acc, diagnostics=diag)
-        )
+        state = _initialized_jit(self.state, self.params, self.system)
+        return dataclasses.replace(self, state=state)
 
     def step(self) -> Simulation:
-        """One pure time step (jit-compiled)."""
+        """One pure time step (jit-compiled); ``Gravity(every=k)`` steps ``k`` at once."""
         return dataclasses.replace(self, state=_step_jit(self.state, self.params, self.system))
 
     def run(self, n_steps: int, **kwargs) -> Simulation:
@@ -375,14 +397,42 @@ def resize_state(state: State, cfg: NeighborConfig) -> State:
 
 
 _build_jit = jax.jit(nb.build, static_argnums=3)
-_step_jit = jax.jit(step)
+_step_jit = jax.jit(impulse_step)
 
 
 @jax.jit
-def _body_forces_jit(state, params, system):
-    b = state.bodies
-    arm = quat_rotate(b.quat[state.body], b.offsets)
-    return body_forces(state, params, system, state.vel, state.spin, state.time, arm)
+def _initialized_jit(s: State, params, system) -> State:
+    field = gravity_field(s, params, system) if system.gravity is not None else None
+    if field is not None:
+        s = dataclasses.replace(s, field_acc=field)
+        if s.points is not None:
+            pts = s.points
+            acc_p = point_mass_accelerations(pts, s.pos, s.mass, params.G, params.softening)
+            s = dataclasses.replace(s, points=dataclasses.replace(pts, acc=acc_p))
+    inline = field if inline_field(system) else None
+    if s.bodies is not None:
+        b = s.bodies
+        arm = quat_rotate(b.quat[s.body], b.offsets)
+        f, t, _, diag = body_forces(s, params, system, s.vel, s.spin, s.time, arm, inline)
+        bodies = dataclasses.replace(b, force=f, torque=t)
+        return dataclasses.replace(s, bodies=bodies, diagnostics=diag)
+    acc, ang_acc, _, diag = accelerations(s, params, system, s.vel, s.spin, s.time, inline)
+    return dataclasses.replace(s, acc=acc, ang_acc=ang_acc, diagnostics=diag)
+
+
+def _gravity_config(self_gravity, point_masses) -> Gravity | None:
+    if isinstance(self_gravity, Gravity):
+        return self_gravity
+    if self_gravity is True:
+        return Gravity()
+    if isinstance(self_gravity, str):
+        return Gravity(method=self_gravity)
+    if self_gravity not in (None, False):
+        raise ValueError(
+            f"self_gravity must be True/False, a method name or a jaxdem.Gravity, got "
+            f"{self_gravity!r}."
+        )
+    return None if point_masses is None else Gravity(self_gravity=False)
 
 
 def _with_bodies(state: State) -> State:
@@ -396,8 +446,3 @@ def _with_bodies(state: State) -> State:
     return dataclasses.replace(
         state, bodies=bodies, vel=vel, spin=spin, contact_mass=bodies.mass[state.body]
     )
-
-
-@jax.jit
-def _accel_jit(state, params, system):
-    return accelerations(state, params, system, state.vel, state.spin, state.time)

@@ -64,9 +64,12 @@ class State(eqx.Module):
         contacts: contact history (:class:`Contacts`).
         diagnostics: counters from the last force evaluation (contacts,
             largest overlap since the driver last reset it).
+        field_acc: ``(N, 3)`` acceleration due to self-gravity and point
+            masses at its last evaluation [m/s^2] (zeros without them).
         bodies: :class:`jaxdem._bodies.Bodies` when particles are bonded into
             rigid aggregates (the particle fields then follow the bodies), or
             ``None`` for free spheres.
+        points: :class:`jaxdem.PointMasses` (external attractors), or ``None``.
     """
 
     pos: Array
@@ -84,7 +87,9 @@ class State(eqx.Module):
     nbrs: NeighborList
     contacts: Contacts
     diagnostics: Diagnostics
+    field_acc: Array = None
     bodies: object = None
+    points: object = None
 
     @property
     def n(self) -> int:

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from ._contact import ContactModel
+from ._gravity import G_SI, Gravity
 from ._material import Material
 from ._neighbors import NeighborConfig
 from ._rigid import RotationSolver
@@ -33,12 +34,15 @@ class System(eqx.Module):
         rotation: :class:`jaxdem._rigid.RotationSolver` for rigid aggregates.
         naive_reduction: benchmark only: find each body's members by a scan
             over all particles (O(N x B)) instead of segment sums.
+        gravity: :class:`jaxdem.Gravity` (self-gravity, point masses, how
+            often the field is evaluated), or ``None``: uniform gravity only.
     """
 
     neighbors: NeighborConfig
     model: ContactModel = ContactModel()
     rotation: RotationSolver = RotationSolver()
     naive_reduction: bool = eqx.field(default=False, static=True)
+    gravity: Gravity | None = None
 
 
 class Params(eqx.Module):
@@ -49,9 +53,14 @@ class Params(eqx.Module):
         walls: :class:`Walls` with their own materials.
         gravity: ``(3,)`` uniform gravitational acceleration [m/s^2].
         dt: time step [s].
+        G: gravitational constant of self-gravity and point masses
+            [m^3 kg^-1 s^-2] (SI by default).
+        softening: Plummer softening length of the gravitational field [m].
     """
 
     material: Material
     walls: Walls = eqx.field(default_factory=no_walls)
     gravity: Array = eqx.field(default=(0.0, 0.0, 0.0), converter=_as_float)
     dt: Array = eqx.field(default=1e-5, converter=_as_float)
+    G: Array = eqx.field(default=G_SI, converter=_as_float)
+    softening: Array = eqx.field(default=0.0, converter=_as_float)

@@ -106,7 +106,7 @@ def cloud(shapes, box: float, fraction: float = CLOUD_FRACTION, seed: int = 0):
             fails += 1
             if fails % 200 == 0:
                 height *= 1.1
-        for p, r, k in zip(pts, shape.radii, keys):
+        for p, r, k in zip(pts, shape.radii, keys, strict=True):
             grid.setdefault(k, []).append(len(centres))
             centres.append(p)
             radii.append(float(r))
@@ -115,7 +115,7 @@ def cloud(shapes, box: float, fraction: float = CLOUD_FRACTION, seed: int = 0):
 
 
 def _overlaps(pts, rad, keys, grid, centres, radii, gap) -> bool:
-    for p, r, (i, j, k) in zip(pts, rad, keys):
+    for p, r, (i, j, k) in zip(pts, rad, keys, strict=True):
         near = [m for di in (-1, 0, 1) for dj in (-1, 0, 1) for dk in (-1, 0, 1)
                 for m in grid.get((i + di, j + dj, k + dk), ())]  # fmt: skip
         if near:
@@ -162,7 +162,8 @@ class BoxFill(Scenario):
             raise ValueError(f"--n must be >= 1, got {n}.")
         shape = settings.get("shape", "sphere")
         if shape not in SHAPE_CHOICES:
-            raise ValueError(f"unknown --shape {shape!r}; choose one of {', '.join(SHAPE_CHOICES)}.")
+            choices = ", ".join(SHAPE_CHOICES)
+            raise ValueError(f"unknown --shape {shape!r}; choose one of {choices}.")
         body_ids = None
         if shape == "sphere":
             spacing = settings["spacing"]
