@@ -114,3 +114,28 @@ def test_aggregate_cloud_has_no_overlaps_and_fits_the_box():
         cloud([_shapes.rod(0.02)], box=0.1)
     with pytest.raises(ValueError, match="too small"):
         grain_counts("cube", 7)
+
+
+def test_collapse_scenario_reports_the_pile(tmp_path, x64):
+    summary = run_scenario(
+        "collapse", tmp_path / "c", n=40, steps=300, progress=False, vtk=False, dtype="float64"
+    )
+    assert summary["n_spheres"] == 40 and summary["steps"] % summary["gravity_every"] == 0
+    names = {p.name for p in (tmp_path / "c").iterdir()}
+    assert {"collapse.png", "summary.json"} <= names
+    for key in ("bulk_radius_m", "bulk_density_kg_m3", "packing_fraction", "total_energy_J"):
+        assert np.isfinite(summary[key])
+    # an isolated cloud at rest: no net momentum appears
+    assert max(abs(p) for p in summary["momentum_kg_m_s"]) < 1e-6 * summary["n_spheres"] * 1.4e9
+
+
+def test_pile_properties_of_a_uniform_ball():
+    from jaxdem._scenarios.collapse import pile_properties
+
+    rng = np.random.default_rng(0)
+    u = rng.normal(size=(20000, 3))
+    pos = (
+        100.0 * rng.uniform(size=20000)[:, None] ** (1 / 3) * u / np.linalg.norm(u, axis=1)[:, None]
+    )
+    props = pile_properties(pos, np.full(20000, 1e-6), np.ones(20000), density=1.0)
+    assert abs(props["bulk_radius_m"] / 100.0 - 1) < 0.01 and props["bound_fraction"] == 1.0

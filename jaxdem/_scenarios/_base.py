@@ -8,7 +8,10 @@ import importlib
 
 __all__ = ["Scenario", "get_scenario", "scenario_names"]
 
-_REGISTRY = {"box-fill": "jaxdem._scenarios.box_fill:BoxFill"}
+_REGISTRY = {
+    "box-fill": "jaxdem._scenarios.box_fill:BoxFill",
+    "collapse": "jaxdem._scenarios.collapse:Collapse",
+}
 
 
 class Scenario(abc.ABC):

@@ -68,9 +68,15 @@ def run_scenario(
         settings = scenario.settings(**{k: v for k, v in settings.items() if v is not None})
         _io.prepare_output_dir(directory, overwrite=overwrite)  # fail before any work
         sim = scenario.build(settings)
-        total = settings["steps"]
-        save_every = save_every or max(total // 10, 1)
-        save_every = min(save_every, total) if total else 1
+        # With Gravity(every=k) the run advances in units of k steps.
+        k = 1 if sim.system.gravity is None else sim.system.gravity.every
+        total = settings["steps"] = k * -(-int(settings["steps"]) // k)
+        save_every = save_every or k * max(total // (10 * k), 1)
+        save_every = min(save_every, total) if total else k
+        if save_every % k:
+            raise ValueError(
+                f"--save-every ({save_every}) must be a multiple of {k} (gravity kicks)."
+            )
         writer = Output(
             directory, overwrite=True, vtk=vtk, attrs=attrs_of(name, settings, save_every)
         )

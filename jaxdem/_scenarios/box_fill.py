@@ -19,6 +19,7 @@ import math
 
 import numpy as np
 
+from . import _packing
 from ._base import Scenario
 
 SHAPE_CHOICES = ("sphere", "dumbbell", "diamond", "tetrahedron", "rod", "cube", "mixed")
@@ -54,75 +55,13 @@ def lattice(n: int, radius: float, box: float, spacing: float, seed: int = 0):
 
 def grain_counts(shape: str, n: int) -> dict[str, int]:
     """Grains of each shape with (about) ``n`` member spheres in all."""
-    from .. import _shapes
-
-    names = MIXED if shape == "mixed" else (shape,)
-    share = n // len(names)
-    counts = {k: share // _shapes.get_shape(k).n_spheres for k in names}
-    if sum(counts.values()) == 0:
-        smallest = min(names, key=lambda k: _shapes.get_shape(k).n_spheres)
-        raise ValueError(
-            f"--n {n} is too small for --shape {shape}: a {smallest} alone has "
-            f"{_shapes.get_shape(smallest).n_spheres} spheres."
-        )
-    return counts
+    return _packing.grain_counts(shape, n, MIXED)
 
 
 def cloud(shapes, box: float, fraction: float = CLOUD_FRACTION, seed: int = 0):
-    """Random sequential addition of rigid grains above the floor of a ``box``-wide box.
-
-    Each grain (a :class:`~jaxdem.Shape`, in the order given) gets a uniformly
-    random orientation and a uniformly random position inside a column of the
-    box's footprint, tall enough to hold the grains at solid ``fraction``; a
-    grain whose members would overlap an already placed member (or a wall) is
-    redrawn, and the column grows by 10% after 200 failures in a row.
-
-    Returns:
-        ``(positions (N, 3), radii (N,), body_ids (N,))``, bodies in order.
-    """
-    from .. import _shapes
-
-    rng = np.random.default_rng(seed)
-    r_max = max(float(s.radii.max()) for s in shapes)
-    volume = sum(float(np.sum(4.0 / 3.0 * np.pi * s.radii**3)) for s in shapes)
-    height = volume / (fraction * box * box)
-    cell = 2.0 * r_max
-    grid: dict[tuple, list[int]] = {}
-    centres, radii, bodies = [], [], []
-    gap = 1e-3 * r_max  # members start apart by at least this much
-    for b, shape in enumerate(shapes):
-        extent = float(np.max(np.linalg.norm(shape.offsets, axis=1) + shape.radii))
-        if 2.0 * extent >= box:
-            raise ValueError(f"a {shape.name} ({2 * extent:.3g} m across) does not fit the box.")
-        fails = 0
-        while True:
-            q = _shapes.random_quaternions(1, seed=rng)[0]
-            com = np.array([*rng.uniform(extent, box - extent, 2),
-                            rng.uniform(extent, max(height, 2.0 * extent) - extent)])  # fmt: skip
-            pts = shape.place(com, q)
-            keys = [tuple(k) for k in np.floor(pts / cell).astype(int)]
-            if not _overlaps(pts, shape.radii, keys, grid, centres, radii, gap):
-                break
-            fails += 1
-            if fails % 200 == 0:
-                height *= 1.1
-        for p, r, k in zip(pts, shape.radii, keys, strict=True):
-            grid.setdefault(k, []).append(len(centres))
-            centres.append(p)
-            radii.append(float(r))
-            bodies.append(b)
-    return np.array(centres), np.array(radii), np.array(bodies)
-
-
-def _overlaps(pts, rad, keys, grid, centres, radii, gap) -> bool:
-    for p, r, (i, j, k) in zip(pts, rad, keys, strict=True):
-        near = [m for di in (-1, 0, 1) for dj in (-1, 0, 1) for dk in (-1, 0, 1)
-                for m in grid.get((i + di, j + dj, k + dk), ())]  # fmt: skip
-        if near:
-            d = np.linalg.norm(np.asarray([centres[m] for m in near]) - p, axis=1)
-            if np.any(d < np.asarray([radii[m] for m in near]) + r + gap):
-                return True
-    return False
+    """Random loose packing of ``shapes`` above the floor of a ``box``-wide box
+    (:func:`jaxdem._scenarios._packing.random_packing` in a growing column)."""
+    return _packing.random_packing(shapes, _packing.Column(box), fraction, seed)
 
 
 class BoxFill(Scenario):
@@ -202,12 +141,7 @@ class BoxFill(Scenario):
     @staticmethod
     def grains(shape: str, n: int, seed: int):
         """Member positions and body ids of a random cloud of ``shape`` grains."""
-        from .. import _shapes
-
-        counts = grain_counts(shape, n)
-        grains = [_shapes.get_shape(k, radius=RADIUS) for k, c in counts.items() for _ in range(c)]
-        order = np.random.default_rng(seed).permutation(len(grains))  # mixed: shapes interleaved
-        pos, _, body_ids = cloud([grains[i] for i in order], BOX, seed=seed)
+        pos, _, body_ids = cloud(_packing.grains(shape, n, RADIUS, MIXED, seed), BOX, seed=seed)
         return pos, body_ids
 
     def summarize(self, sim, settings):
