@@ -73,7 +73,7 @@ def build_sim(
     return sim
 
 
-def aggregate_ms(sim, repeats: int) -> float:
+def aggregate_ms(sim, repeats: int, dt: float = DT) -> float:
     """Time per step of the aggregate operations alone: body sums, rotation, member motion."""
     import dataclasses
 
@@ -89,7 +89,7 @@ def aggregate_ms(sim, repeats: int) -> float:
     @jax.jit
     def ops(bodies):
         def body(bb, _):
-            q, w = rotate_bodies(bb.quat, bb.w_body, bb.torque, bb.inertia, DT, sy.rotation)
+            q, w = rotate_bodies(bb.quat, bb.w_body, bb.torque, bb.inertia, dt, sy.rotation)
             pos, vel, spin, arm = member_motion(bb, st.body, bb.com, bb.vel, q, bb.spin())
             f, t = body_sums(pos, spin, arm, st.body, bb.count, sy.naive_reduction)
             # every result feeds the next iteration, so nothing is dead or hoisted

@@ -92,6 +92,10 @@ class Collapse(Scenario):
             "--every", type=int, default=None,
             help="steps between gravity kicks (default: Gravity.auto, 200 per t_dyn)",
         )  # fmt: skip
+        parser.add_argument(
+            "--fraction", type=float, default=FRACTION,
+            help=f"solid fraction of the initial cloud ({FRACTION})",
+        )  # fmt: skip
         parser.add_argument("--seed", type=int, default=0, help="seed of the initial cloud")
 
     def build(self, settings):
@@ -116,7 +120,10 @@ class Collapse(Scenario):
             if shape == "sphere"
             else _packing.grains(shape, n, RADIUS, MIXED, settings["seed"])
         )
-        pos, _, body = _packing.random_packing(grains, _packing.Ball(), FRACTION, settings["seed"])
+        fraction = settings.get("fraction", FRACTION)
+        if not 0 < fraction <= 0.35:
+            raise ValueError(f"--fraction must be in (0, 0.35] (a loose cloud), got {fraction}.")
+        pos, _, body = _packing.random_packing(grains, _packing.Ball(), fraction, settings["seed"])
         n = len(pos)
         m_sphere = DENSITY * 4.0 / 3.0 * math.pi * RADIUS**3
         mass = n * m_sphere
@@ -124,7 +131,7 @@ class Collapse(Scenario):
         omega = settings["spin"] * math.sqrt(G * mass / r_cloud**3)
         vel = np.cross([0.0, 0.0, omega], pos)
         # Contacts must hold the infall speed and the settled pile's central pressure.
-        r_pile = r_cloud * (FRACTION / 0.6) ** (1.0 / 3.0)
+        r_pile = r_cloud * (fraction / 0.6) ** (1.0 / 3.0)
         v_in = math.sqrt(2.0 * G * mass * (1.0 / r_pile - 1.0 / r_cloud))
         rho_pile = 0.6 * DENSITY
         pressure = 2.0 * math.pi / 3.0 * G * rho_pile**2 * r_pile**2
