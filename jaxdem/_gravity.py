@@ -39,7 +39,8 @@ __all__ = [
 ]
 
 G_SI = 6.674e-11  # m^3 kg^-1 s^-2
-METHODS = ("direct",)
+METHODS = ("direct", "fast")
+STEP_METHODS = ("direct",)  # what the time step evaluates (see Gravity)
 DEFAULT_BLOCK = 256
 KICKS_PER_TDYN = 200
 
@@ -52,6 +53,7 @@ def gravity_accelerations(
     G=G_SI,
     method: str = "direct",
     block: int = DEFAULT_BLOCK,
+    **fast_options,
 ) -> Array:
     """Gravitational accelerations ``(N, 3)`` of ``N`` particles on each other.
 
@@ -61,8 +63,13 @@ def gravity_accelerations(
         softening: Plummer softening length ``eps`` [m] (scalar; 0 is exact
             Newtonian gravity, particles must then not coincide).
         G: gravitational constant (SI by default; pass 1.0 for N-body units).
-        method: ``"direct"`` (see the module docstring).
+        method: ``"direct"`` (see the module docstring) or ``"fast"``: the
+            Barnes-Hut tree of :mod:`jaxdem._gravity_fast` (about 5e-4 RMS
+            error at its default ``theta=0.5, order=3``; docs/gravity.md).
         block: targets per block of the direct sum (memory ``O(N x block)``).
+        fast_options: for ``"fast"``: ``theta``, ``order``, ``leaf_size`` or a
+            prebuilt ``plan`` (:func:`jaxdem._gravity_fast.build_plan`; needed
+            under ``jit``/``vmap``, where the host-side tree cannot be built).
 
     Returns:
         ``(N, 3)`` accelerations [m/s^2], in the dtype of ``positions``.
@@ -75,6 +82,12 @@ def gravity_accelerations(
     m = jnp.asarray(masses, pos.dtype)
     if m.shape != pos.shape[:1]:
         raise ValueError(f"masses must have shape ({pos.shape[0]},), got {m.shape}.")
+    if method == "fast":
+        from ._gravity_fast import fast_accelerations
+
+        return fast_accelerations(pos, m, softening, G=G, **fast_options)
+    if fast_options:
+        raise ValueError(f"options {sorted(fast_options)} are for method='fast' only.")
     if int(block) < 1:
         raise ValueError(f"block must be >= 1, got {block}.")
     eps = jnp.asarray(softening, pos.dtype)
@@ -185,7 +198,8 @@ class Gravity(eqx.Module):
     Attributes:
         self_gravity: particles attract each other (else only the point masses
             of ``State.points`` act, if any).
-        method: backend of :func:`gravity_accelerations` (``"direct"``).
+        method: backend of :func:`gravity_accelerations` used in the step
+            (``"direct"``; the fast tree is not wired into the step yet).
         block: targets per block of the direct sum.
         every: the field is evaluated every ``every`` steps. ``1``: it is part
             of the force of every step (plain leapfrog). ``k > 1``: impulse
@@ -216,9 +230,16 @@ class Gravity(eqx.Module):
         return cls(every=max(1, int(t_dyn / (kicks * dt))), **kw)
 
     def __check_init__(self):
-        if self.method not in METHODS:
+        if self.method not in STEP_METHODS:
+            hint = (
+                " The fast tree needs a host-side plan rebuilt between compiled chunks, which "
+                "the time step does not do yet; use it through jaxdem.gravity_accelerations."
+                if self.method == "fast"
+                else ""
+            )
             raise ValueError(
-                f"unknown gravity method {self.method!r}; choose one of {', '.join(METHODS)}."
+                f"gravity method {self.method!r} is not available in the time step; choose "
+                f"{', '.join(STEP_METHODS)}.{hint}"
             )
         if int(self.every) < 1:
             raise ValueError(f"Gravity(every=...) must be an integer >= 1, got {self.every}.")
