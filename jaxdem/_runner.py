@@ -118,7 +118,9 @@ def run(
       smaller radius, stops with :class:`OverlapError` above 50%;
     - stops with :class:`SimulationError` if the state is no longer finite;
     - every ``save_every`` steps hands the simulation to ``writer`` (an
-      :class:`jaxdem.Output`) and calls ``callback(sim)``;
+      :class:`jaxdem.Output`) and calls ``callback(sim)``; without
+      ``save_every``, calls ``callback(sim)`` after every chunk (and
+      ``writer`` at the end);
     - updates a progress bar.
     """
     n_steps = int(n_steps)
@@ -174,8 +176,8 @@ def run(
             if at_save or done == n_steps:
                 if writer is not None and (at_save or save_every is None):
                     writer.write(sim)
-                if callback is not None:
-                    callback(sim)
+            if callback is not None and (at_save or save_every is None or done == n_steps):
+                callback(sim)
     finally:
         if bar is not None:
             bar.close()

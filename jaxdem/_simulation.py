@@ -372,19 +372,23 @@ def grow(cfg: NeighborConfig, nbrs, headroom: float = HEADROOM) -> NeighborConfi
     """
     sized = fit(cfg, nbrs, headroom)
     cell = int(nbrs.max_occupancy) > cfg.cell_capacity
+    slots = cell or int(nbrs.max_count) > cfg.capacity
+    pairs = cell or int(nbrs.n_pairs) > cfg.pair_capacity
+    walls = int(nbrs.n_wall_pairs) > cfg.wall_capacity
+    if bool(nbrs.overflow) and not (slots or pairs or walls):
+        # The overflow happened at an earlier rebuild of the chunk, whose counts are
+        # gone: which list is unknown, so grow them all (else the chunk would be redone
+        # with the same capacities forever).
+        cell = slots = pairs = walls = True
 
     def new(current, needed, overflowed):
         return max(current * 2, needed) if overflowed else current
 
     return dataclasses.replace(
         cfg,
-        capacity=new(cfg.capacity, sized.capacity, cell or int(nbrs.max_count) > cfg.capacity),
-        pair_capacity=new(
-            cfg.pair_capacity, sized.pair_capacity, cell or int(nbrs.n_pairs) > cfg.pair_capacity
-        ),
-        wall_capacity=new(
-            cfg.wall_capacity, sized.wall_capacity, int(nbrs.n_wall_pairs) > cfg.wall_capacity
-        ),
+        capacity=new(cfg.capacity, sized.capacity, slots),
+        pair_capacity=new(cfg.pair_capacity, sized.pair_capacity, pairs),
+        wall_capacity=new(cfg.wall_capacity, sized.wall_capacity, walls),
         cell_capacity=new(cfg.cell_capacity, sized.cell_capacity, cell),
     )
 

@@ -595,3 +595,23 @@ def test_remap_history_follows_pairs_and_wall_contacts():
 def _index_of(nbrs, pair):
     lo, hi = np.asarray(nbrs.lo), np.asarray(nbrs.hi)
     return int(np.nonzero((lo == pair[0]) & (hi == pair[1]))[0][0])
+
+
+def test_grow_when_the_overflow_was_at_an_earlier_rebuild_of_the_chunk():
+    """Overflow flagged but the last rebuild's counts fit: every list grows (no endless redo)."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from jaxdem._simulation import grow
+
+    sim = jd.Simulation.create(
+        np.array([[0.0, 0, 0], [3.0, 0, 0]]), 1.0, masses=1.0, material=jd.Material(k_n=1.0),
+        dt=1e-3,
+    )  # fmt: skip
+    cfg = sim.system.neighbors
+    nbrs = dataclasses.replace(sim.state.nbrs, overflow=jnp.asarray(True))
+    bigger = grow(cfg, nbrs)
+    assert bigger.capacity > cfg.capacity and bigger.pair_capacity > cfg.pair_capacity
+    assert bigger.wall_capacity > cfg.wall_capacity and bigger.cell_capacity > cfg.cell_capacity
+    assert grow(cfg, sim.state.nbrs) == cfg  # no overflow: nothing changes

@@ -104,3 +104,13 @@ def test_output_and_resume_continue_bit_for_bit(tmp_path):
     assert (tmp_path / "b" / "particles.pvd").read_text().count(
         "<DataSet"
     ) == 3  # steps 200, 400, 600
+
+
+def test_callback_after_every_chunk_without_save_every():
+    sim = jd.Simulation.create(
+        [[0.0, 0, 1.0]], 0.1, masses=1.0, material=jd.Material(k_n=1e3), dt=1e-3,
+        gravity=(0, 0, -1.0),
+    )  # fmt: skip
+    seen = []
+    sim.run(500, chunk=100, progress=False, callback=lambda s: seen.append(int(s.state.step_count)))
+    assert seen == [100, 200, 300, 400, 500]
