@@ -150,7 +150,11 @@ class Collapse(Scenario):
         )
         rho_cloud = mass / (4.0 / 3.0 * math.pi * r_cloud**3)
         t_ff = free_fall_time(rho_cloud)
-        settings.update(dt=float(dt), k_n=float(best.k_n), every=gravity.every, t_ff_s=t_ff)
+        # Angular momentum of the cloud spinning at its critical rate: the scale of L.
+        l_scale = 0.4 * mass * r_cloud**2 * math.sqrt(G * mass / r_cloud**3)
+        settings.update(
+            dt=float(dt), k_n=float(best.k_n), every=gravity.every, t_ff_s=t_ff, L_scale=l_scale
+        )
         if settings.get("time") is None:
             settings["time"] = round(3.0 * t_ff, 1)
         if settings.get("steps") is None:
@@ -209,8 +213,9 @@ class Collapse(Scenario):
         ax[0].set(xlabel="time / free-fall time", ylabel="energy / |E_0|", title="energy")
         ax[0].legend()
         lz = np.array([s["angular_momentum_kg_m2_s"] for s in series])
-        ax[1].plot(t, np.linalg.norm(lz, axis=1), "o-", color="C3")
-        ax[1].set(xlabel="time / free-fall time", ylabel="|L| [kg m^2/s]", title="angular momentum")
+        ax[1].plot(t, np.linalg.norm(lz, axis=1) / settings["L_scale"], "o-", color="C3")
+        ax[1].set(xlabel="time / free-fall time", ylabel="|L| / L_crit",
+                  title="angular momentum (L_crit: cloud at critical spin)")  # fmt: skip
         ax[2].plot(t, [s["bulk_radius_m"] for s in series], "o-", color="C2")
         ax[2].set(xlabel="time / free-fall time", ylabel="bulk radius [m]")
         ax[2].set_title(f"{series[-1]['n_grains']} grains: packing "
