@@ -25,6 +25,7 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 __all__ = [
@@ -40,7 +41,7 @@ __all__ = [
 
 G_SI = 6.674e-11  # m^3 kg^-1 s^-2
 METHODS = ("direct", "fast")
-STEP_METHODS = ("direct",)  # what the time step evaluates (see Gravity)
+STEP_METHODS = ("direct", "fast")  # what the time step evaluates (see Gravity)
 DEFAULT_BLOCK = 256
 KICKS_PER_TDYN = 200
 
@@ -198,8 +199,13 @@ class Gravity(eqx.Module):
     Attributes:
         self_gravity: particles attract each other (else only the point masses
             of ``State.points`` act, if any).
-        method: backend of :func:`gravity_accelerations` used in the step
-            (``"direct"``; the fast tree is not wired into the step yet).
+        method: backend of :func:`gravity_accelerations` used in the step:
+            ``"direct"`` or ``"fast"`` (the tree; its plan, ``State.gravity_plan``,
+            is rebuilt on the host between compiled chunks once a particle has
+            moved more than ``margin`` since the last build).
+        theta, order: accuracy knobs of ``"fast"`` (docs/gravity.md).
+        margin: ``"fast"`` only: how far particles may move before the plan is
+            rebuilt [m] (default: the largest particle radius).
         block: targets per block of the direct sum.
         every: the field is evaluated every ``every`` steps. ``1``: it is part
             of the force of every step (plain leapfrog). ``k > 1``: impulse
@@ -212,6 +218,9 @@ class Gravity(eqx.Module):
     method: str = eqx.field(default="direct", static=True)
     block: int = eqx.field(default=DEFAULT_BLOCK, static=True)
     every: int = eqx.field(default=1, static=True)
+    theta: float = eqx.field(default=0.5, static=True)
+    order: int = eqx.field(default=3, static=True)
+    margin: float | None = eqx.field(default=None, static=True)
 
     @classmethod
     def auto(
@@ -231,16 +240,12 @@ class Gravity(eqx.Module):
 
     def __check_init__(self):
         if self.method not in STEP_METHODS:
-            hint = (
-                " The fast tree needs a host-side plan rebuilt between compiled chunks, which "
-                "the time step does not do yet; use it through jaxdem.gravity_accelerations."
-                if self.method == "fast"
-                else ""
-            )
             raise ValueError(
                 f"gravity method {self.method!r} is not available in the time step; choose "
-                f"{', '.join(STEP_METHODS)}.{hint}"
+                f"{', '.join(STEP_METHODS)}."
             )
+        if not 0 < self.theta < 1:
+            raise ValueError(f"Gravity(theta=...) must be in (0, 1), got {self.theta}.")
         if int(self.every) < 1:
             raise ValueError(f"Gravity(every=...) must be an integer >= 1, got {self.every}.")
         if int(self.block) < 1:
@@ -341,3 +346,14 @@ def gravity_potential_energy(
         inv_p = jnp.where(off, jax.lax.rsqrt(jnp.where(off, s2, 1.0)), 0.0)
         energy = energy - 0.5 * jnp.sum(points.mass[:, None] * points.mass[None, :] * inv_p)
     return jnp.asarray(G, pos.dtype) * energy
+
+
+def build_gravity_plan(positions, masses, radius, gravity: Gravity):
+    """The fast tree's plan for the current positions (host side; ``gravity.method == "fast"``)."""
+    from ._gravity_fast import build_plan
+
+    margin = float(np.max(np.asarray(radius))) if gravity.margin is None else gravity.margin
+    return build_plan(
+        np.asarray(positions), np.asarray(masses), theta=gravity.theta, order=gravity.order,
+        margin=margin,
+    )  # fmt: skip

@@ -19,6 +19,7 @@ from ._bodies import body_sums, member_motion, momentum_of, spin_from_momentum
 from ._contact import ContactHistory
 from ._forces import pair_forces, wall_forces
 from ._gravity import gravity_accelerations, point_mass_accelerations, point_mass_field
+from ._gravity_fast import fast_accelerations
 from ._rigid import quat_rotate, rotate_bodies
 from ._state import Contacts, Diagnostics, State
 from ._system import Params, System
@@ -58,7 +59,16 @@ def gravity_field(state: State, params: Params, system: System) -> Array:
     if g is None:
         return acc
     with jax.named_scope("gravity"):
-        if g.self_gravity:
+        if g.self_gravity and g.method == "fast":
+            if state.gravity_plan is None:
+                raise ValueError(
+                    "Gravity(method='fast') needs state.gravity_plan: use Simulation.run or "
+                    "Simulation.initialized(), which build it."
+                )
+            acc = acc + fast_accelerations(
+                state.pos, state.mass, params.softening, G=params.G, plan=state.gravity_plan
+            )
+        elif g.self_gravity:
             acc = acc + gravity_accelerations(
                 state.pos, state.mass, params.softening, G=params.G, method=g.method,
                 block=g.block,

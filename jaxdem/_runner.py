@@ -140,7 +140,7 @@ def run(
     try:
         while done < n_steps:
             k = min(chunk, n_steps - done)
-            start = _reset_overlap(sim)
+            start = _reset_overlap(sim).with_gravity_plan()
             while True:
                 new = dataclasses.replace(start, state=_specialized(start, k)(start.state))
                 if not bool(new.state.nbrs.overflow):

@@ -20,7 +20,8 @@ from . import _neighbors as nb
 from ._bodies import bodies_from_members, member_motion
 from ._contact import ContactModel
 from ._errors import JaxdemWarning
-from ._gravity import G_SI, Gravity, PointMasses, point_mass_accelerations
+from ._gravity import G_SI, Gravity, PointMasses, build_gravity_plan, point_mass_accelerations
+from ._gravity_fast import needs_rebuild
 from ._integrate import (
     accelerations,
     body_forces,
@@ -318,8 +319,21 @@ class Simulation(eqx.Module):
 
     def initialized(self) -> Simulation:
         """Accelerations at the current positions (the history is not advanced)."""
-        state = _initialized_jit(self.state, self.params, self.system)
-        return dataclasses.replace(self, state=state)
+        sim = self.with_gravity_plan()
+        state = _initialized_jit(sim.state, sim.params, sim.system)
+        return dataclasses.replace(sim, state=state)
+
+    def with_gravity_plan(self) -> Simulation:
+        """Build the fast gravity tree's plan if it is missing or particles moved too far."""
+        g = self.system.gravity
+        if g is None or g.method != "fast" or not g.self_gravity:
+            return self
+        s = self.state
+        plan = s.gravity_plan
+        if plan is not None and plan.n == s.n and not bool(needs_rebuild(plan, s.pos)):
+            return self
+        plan = build_gravity_plan(s.pos, s.mass, s.radius, g)
+        return dataclasses.replace(self, state=dataclasses.replace(s, gravity_plan=plan))
 
     def step(self) -> Simulation:
         """One pure time step (jit-compiled); ``Gravity(every=k)`` steps ``k`` at once."""

@@ -70,6 +70,8 @@ class State(eqx.Module):
             rigid aggregates (the particle fields then follow the bodies), or
             ``None`` for free spheres.
         points: :class:`jaxdem.PointMasses` (external attractors), or ``None``.
+        gravity_plan: the fast gravity tree's plan (``Gravity(method="fast")``),
+            rebuilt by the driver between chunks; not saved in snapshots.
     """
 
     pos: Array
@@ -90,6 +92,7 @@ class State(eqx.Module):
     field_acc: Array = None
     bodies: object = None
     points: object = None
+    gravity_plan: object = None
 
     @property
     def n(self) -> int:

@@ -313,3 +313,25 @@ def test_default_kick_rule_keeps_a_settled_pile(x64):
     # so compare what is not: its size, and that the kicks inject no energy.
     assert abs(_bulk_radius(b) / _bulk_radius(a) - 1) < 2e-3  # measured 7e-4
     assert float(b.kinetic_energy()) < 2 * float(a.kinetic_energy())
+
+
+@pytest.mark.slow
+def test_fast_tree_in_the_step_follows_the_direct_sum(tmp_path):
+    """A collapsing cloud with Gravity(method='fast'): close to direct, plan rebuilt as it moves."""
+    fast = _collapsing_cloud(n=200, every=jd.Gravity(method="fast", margin=0.02), dtype=None)
+    assert fast.state.gravity_plan is not None
+    direct = _collapsing_cloud(n=200, dtype=None)
+    plan0 = fast.state.gravity_plan
+    a = direct.run(1000, progress=False).state
+    b_sim = fast.run(1000, chunk=100, progress=False)
+    b = b_sim.state
+    assert b.gravity_plan is not plan0  # rebuilt between chunks once particles moved
+    scale = float(jnp.max(jnp.linalg.norm(a.pos - a.pos.mean(0), axis=1)))
+    dev = np.asarray(jnp.linalg.norm(a.pos - b.pos, axis=1))
+    # Force errors ~5e-4; collisions amplify differences for the few grains in contact.
+    assert np.quantile(dev, 0.9) < 1e-4 * scale
+    np.testing.assert_allclose(b.kinetic_energy(), a.kinetic_energy(), rtol=1e-2)
+    # snapshots leave the plan out; a loaded run rebuilds it
+    back, _ = jd.load_simulation(jd.save_simulation(tmp_path / "f.h5", b_sim))
+    assert back.state.gravity_plan is None
+    assert back.run(200, progress=False).state.gravity_plan is not None

@@ -197,4 +197,6 @@ def test_fast_method_through_the_public_interface():
     with pytest.raises(ValueError, match="method='fast' only"):
         gravity_accelerations(pos, m, theta=0.5)
     with pytest.raises(ValueError, match="not available in the time step"):
-        jd.Gravity(method="fast")
+        jd.Gravity(method="fmm")
+    with pytest.raises(ValueError, match="theta"):
+        jd.Gravity(method="fast", theta=1.5)
