@@ -14,7 +14,23 @@ import math
 
 import numpy as np
 
-__all__ = ["random_packing", "Column", "Ball"]
+__all__ = ["random_packing", "Column", "Ball", "SHAPE_CHOICES", "MIXED"]
+
+SHAPE_CHOICES = ("sphere", "dumbbell", "diamond", "tetrahedron", "rod", "cube", "mixed")
+MIXED = ("dumbbell", "diamond", "tetrahedron", "rod", "cube")  # the seed's mix: no free spheres
+
+
+def add_shape_argument(parser) -> None:
+    """The scenarios' ``--shape`` option."""
+    parser.add_argument(
+        "--shape", choices=SHAPE_CHOICES, default="sphere",
+        help="grains: free spheres, one aggregate shape, or mixed aggregates (sphere)",
+    )  # fmt: skip
+
+
+def check_shape(shape: str) -> None:
+    if shape not in SHAPE_CHOICES:
+        raise ValueError(f"unknown --shape {shape!r}; choose one of {', '.join(SHAPE_CHOICES)}.")
 
 
 class Column:

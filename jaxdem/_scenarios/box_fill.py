@@ -22,8 +22,7 @@ import numpy as np
 from . import _packing
 from ._base import Scenario
 
-SHAPE_CHOICES = ("sphere", "dumbbell", "diamond", "tetrahedron", "rod", "cube", "mixed")
-MIXED = ("dumbbell", "diamond", "tetrahedron", "rod", "cube")
+MIXED = _packing.MIXED
 CLOUD_FRACTION = 0.2  # solid fraction of the initial aggregate cloud
 
 BOX = 0.1  # m
@@ -73,10 +72,7 @@ class BoxFill(Scenario):
         parser.add_argument(
             "--n", type=int, default=1000, help="number of (member) spheres (1000; seed: 6400)"
         )
-        parser.add_argument(
-            "--shape", choices=SHAPE_CHOICES, default="sphere",
-            help="grains: free spheres, one aggregate shape, or mixed aggregates (sphere)",
-        )  # fmt: skip
+        _packing.add_shape_argument(parser)
         parser.add_argument(
             "--steps", type=int, default=None, help="total steps (default: --time / dt)"
         )
@@ -100,9 +96,7 @@ class BoxFill(Scenario):
         if n < 1:
             raise ValueError(f"--n must be >= 1, got {n}.")
         shape = settings.get("shape", "sphere")
-        if shape not in SHAPE_CHOICES:
-            choices = ", ".join(SHAPE_CHOICES)
-            raise ValueError(f"unknown --shape {shape!r}; choose one of {choices}.")
+        _packing.check_shape(shape)
         body_ids = None
         if shape == "sphere":
             spacing = settings["spacing"]

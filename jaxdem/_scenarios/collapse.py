@@ -26,10 +26,9 @@ from ._base import Scenario
 
 RADIUS = 50.0  # m
 DENSITY = 2700.0  # kg/m^3
-G = 6.674e-11
+G = 6.674e-11  # jaxdem.G_SI, as a literal: `jaxdem run collapse --help` needs no JAX
 FRACTION = 0.15  # solid fraction of the initial cloud
-SHAPE_CHOICES = ("sphere", "dumbbell", "diamond", "tetrahedron", "rod", "cube", "mixed")
-MIXED = ("dumbbell", "diamond", "tetrahedron", "rod", "cube")
+MIXED = _packing.MIXED
 
 
 def free_fall_time(density: float) -> float:
@@ -72,10 +71,7 @@ class Collapse(Scenario):
         parser.add_argument(
             "--n", type=int, default=500, help="number of (member) spheres (500; seed: 20000)"
         )
-        parser.add_argument(
-            "--shape", choices=SHAPE_CHOICES, default="sphere",
-            help="grains: free spheres, one aggregate shape, or mixed aggregates (sphere)",
-        )  # fmt: skip
+        _packing.add_shape_argument(parser)
         parser.add_argument(
             "--time", type=float, default=None,
             help="simulated time [s] (default: 3 free-fall times of the cloud)",
@@ -107,10 +103,7 @@ class Collapse(Scenario):
         n, shape = settings["n"], settings.get("shape", "sphere")
         if n < 2:
             raise ValueError(f"--n must be >= 2, got {n}.")
-        if shape not in SHAPE_CHOICES:
-            raise ValueError(
-                f"unknown --shape {shape!r}; choose one of {', '.join(SHAPE_CHOICES)}."
-            )
+        _packing.check_shape(shape)
         if not math.isfinite(settings["spin"]) or abs(settings["spin"]) >= 1:
             raise ValueError(
                 f"--spin must be in (-1, 1) (critical spin units), got {settings['spin']}."
