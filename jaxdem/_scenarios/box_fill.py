@@ -65,7 +65,7 @@ def cloud(shapes, box: float, fraction: float = CLOUD_FRACTION, seed: int = 0):
 
 class BoxFill(Scenario):
     name = "box-fill"
-    description = "spheres dropped into an open 10 cm x 10 cm box under lunar gravity"
+    description = "spheres or aggregates dropped into an open 10 cm x 10 cm box under lunar gravity"
 
     @staticmethod
     def add_arguments(parser):
