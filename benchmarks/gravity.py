@@ -197,28 +197,19 @@ def main():
         record["pairs_per_s"] = round(n * (n - 1) / med["ours"], 1)
     record["particles_per_s"] = round(n / med["ours"], 1)
     if args.vs_peers:
-        if "fmm3d" in runs:
-            f_rms, f_p99 = errors(results["fmm3d"][idx], ref)
-            record.update(
-                fmm3d_eps=args.fmm3d_eps,
-                fmm3d_ms_per_eval=round(1e3 * med["fmm3d"], 3),
-                fmm3d_rms_rel_err=f_rms,
-                fmm3d_p99_rel_err=f_p99,
-                ratio_to_fmm3d=round(med["ours"] / med["fmm3d"], 3),
-            )
-        else:
-            record.update(fmm3d="absent")
-        if "pytreegrav" in runs:
-            p_rms, p_p99 = errors(results["pytreegrav"][idx], ref)
-            record.update(
-                pytreegrav_theta=args.pytreegrav_theta,
-                pytreegrav_ms_per_eval=round(1e3 * med["pytreegrav"], 3),
-                pytreegrav_rms_rel_err=p_rms,
-                pytreegrav_p99_rel_err=p_p99,
-                ratio_to_pytreegrav=round(med["ours"] / med["pytreegrav"], 3),
-            )
-        else:
-            record.update(pytreegrav="absent")
+        knobs = (("fmm3d", "eps", args.fmm3d_eps), ("pytreegrav", "theta", args.pytreegrav_theta))
+        for peer, knob, value in knobs:
+            if peer not in runs:
+                record[peer] = "absent"
+                continue
+            rms_p, p99_p = errors(results[peer][idx], ref)
+            record.update({
+                f"{peer}_{knob}": value,
+                f"{peer}_ms_per_eval": round(1e3 * med[peer], 3),
+                f"{peer}_rms_rel_err": rms_p,
+                f"{peer}_p99_rel_err": p99_p,
+                f"ratio_to_{peer}": round(med["ours"] / med[peer], 3),
+            })  # fmt: skip
     record["peak_rss_mb"] = round(peak_rss_mb(), 1)
     print(
         f"{args.method} N={n} {args.dist}: {ms:.1f} ms/eval, rms {rms:.2e}, p99 {p99:.2e}"
