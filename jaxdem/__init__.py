@@ -38,6 +38,11 @@ _EXPORTS = {
     "impulse_step": "_integrate",
     "run": "_runner",
     "advance": "_runner",
+    "trajectory": "_runner",
+    # ensembles, gradients, calibration
+    "Ensemble": "_ensemble",
+    "set_param": "_ensemble",
+    "get_param": "_ensemble",
     # gravity
     "Gravity": "_gravity",
     "PointMasses": "_gravity",
@@ -88,6 +93,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs
         check_parameters,
         suggest_parameters,
     )
+    from ._ensemble import Ensemble, get_param, set_param
     from ._errors import JaxdemWarning, OverlapError, OverlapWarning, SimulationError
     from ._gravity import (
         G_SI,
@@ -100,7 +106,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs
     from ._material import Material, contact_duration, damping_coefficient
     from ._neighbors import NeighborConfig, NeighborList
     from ._output import Output, resume
-    from ._runner import advance, run
+    from ._runner import advance, run, trajectory
     from ._scenarios._driver import run_scenario
     from ._simulation import Simulation, make_state
     from ._state import State

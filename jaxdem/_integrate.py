@@ -145,11 +145,23 @@ def _neighbors_stage(state: State, pos, time, params: Params, system: System):
     with jax.named_scope("neighbors"):
         wall_pos = params.walls.position(time)
         rebuild = nb.needs_rebuild(pos, wall_pos, state.nbrs, system.neighbors)
-        nbrs, contacts = jax.lax.cond(
-            rebuild,
-            lambda: _rebuild(state, pos, wall_pos, params, system),
-            lambda: (state.nbrs, state.contacts),
-        )
+        keep = (state.nbrs, state.contacts)
+        axis = system.ensemble_axis
+        if axis is None:
+            nbrs, contacts = jax.lax.cond(
+                rebuild, lambda: _rebuild(state, pos, wall_pos, params, system), lambda: keep
+            )
+        else:
+            # Under vmap a batched predicate would turn the cond into a select that
+            # rebuilds every member every step. Decide for the whole ensemble: rebuild
+            # (all members, keeping the result only where needed) when any needs it.
+            anyone = jax.lax.psum(rebuild.astype(jnp.int32), axis) > 0
+
+            def where_needed():
+                fresh = _rebuild(state, pos, wall_pos, params, system)
+                return jax.tree.map(lambda a, b: jnp.where(rebuild, a, b), fresh, keep)
+
+            nbrs, contacts = jax.lax.cond(anyone, where_needed, lambda: keep)
     return dataclasses.replace(state, pos=pos, nbrs=nbrs, contacts=contacts)
 
 

@@ -18,7 +18,7 @@ from ._errors import OverlapError, OverlapWarning, SimulationError
 from ._integrate import impulse_step
 from ._simulation import Simulation, grow, resize_state
 
-__all__ = ["run", "advance"]
+__all__ = ["run", "advance", "trajectory"]
 
 OVERLAP_WARN = 0.03
 OVERLAP_FATAL = 0.5
@@ -39,15 +39,61 @@ def _check_multiple(n_steps: int, system, what: str = "n_steps") -> None:
 
 
 def _scan(state, params, system, n_steps: int):
-    def body(s, _):
+    return _evolve(state, params, system, n_steps)[0]
+
+
+def _evolve(state, params, system, n_steps: int, *, every=None, observe=None, segment=0):
+    """``n_steps`` steps; ``observe(state)`` after every ``every`` steps; checkpointed.
+
+    The steps are scanned in records of ``every`` steps (the observation is
+    taken at the end of each). With ``segment > 0`` records are grouped into
+    segments of ``segment`` records under ``jax.checkpoint``: reverse mode then
+    keeps only the state at segment starts and recomputes one segment at a
+    time, so memory is O(records / segment + segment x every) states instead
+    of O(steps).
+    """
+    k = _every(system)
+    every = n_steps if every is None else every
+    units = every // k
+
+    def unit(s, _):
         return impulse_step(s, params, system), None
 
-    return jax.lax.scan(body, state, None, length=n_steps // _every(system))[0]
+    def record(s, _):
+        s = jax.lax.scan(unit, s, None, length=units)[0] if units > 1 else unit(s, None)[0]
+        return s, (None if observe is None else observe(s))
+
+    n_records = n_steps // every if every else 0
+    if not segment or segment >= n_records:
+        return jax.lax.scan(record, state, None, length=n_records)
+
+    @jax.checkpoint
+    def seg(s, _):
+        return jax.lax.scan(record, s, None, length=segment)
+
+    n_seg, rest = divmod(n_records, segment)
+    state, obs = jax.lax.scan(seg, state, None, length=n_seg)
+    obs = jax.tree.map(lambda a: a.reshape((n_seg * segment,) + a.shape[2:]), obs)
+    if rest:
+        state, tail = jax.lax.scan(record, state, None, length=rest)
+        obs = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), obs, tail)
+    return state, obs
 
 
-@functools.partial(jax.jit, static_argnums=3)
-def _advance(state, params, system, n_steps: int):
-    return _scan(state, params, system, n_steps)
+def _segment(n_records: int, checkpoint) -> int:
+    """Records per checkpointed segment: ``sqrt(records)`` for ``True``, 0 for off."""
+    if checkpoint is False or checkpoint is None:
+        return 0
+    if checkpoint is True:
+        return max(1, int(round(n_records**0.5)))
+    if int(checkpoint) < 1:
+        raise ValueError(f"checkpoint must be True/False or a positive count, got {checkpoint}.")
+    return int(checkpoint)
+
+
+@functools.partial(jax.jit, static_argnames=("n_steps", "every", "observe", "segment"))
+def _evolve_jit(state, params, system, n_steps, every=None, observe=None, segment=0):
+    return _evolve(state, params, system, n_steps, every=every, observe=observe, segment=segment)
 
 
 _SPECIALIZED: collections.OrderedDict = collections.OrderedDict()
@@ -87,14 +133,45 @@ def _specialized(sim: Simulation, n_steps: int):
     return fn
 
 
-def advance(sim: Simulation, n_steps: int) -> Simulation:
+def advance(sim: Simulation, n_steps: int, *, checkpoint=False) -> Simulation:
     """``n_steps`` steps in one compiled scan, *without* overflow handling.
 
-    Pure and differentiable; the caller must check ``state.nbrs.overflow``.
-    With ``Gravity(every=k)``, ``n_steps`` must be a multiple of ``k``.
+    Pure and differentiable (``jax.grad``, ``jax.vmap``); the caller must
+    check ``state.nbrs.overflow``. With ``Gravity(every=k)``, ``n_steps``
+    must be a multiple of ``k``.
+
+    ``checkpoint`` bounds the memory of reverse-mode gradients: ``True``
+    splits the run into about ``sqrt(n)`` segments of ``sqrt(n)`` steps under
+    ``jax.checkpoint`` (memory grows as ``sqrt(n_steps)``, one extra forward
+    pass of time); an integer gives the steps per segment. It does not change
+    the result.
     """
     _check_multiple(n_steps, sim.system)
-    return dataclasses.replace(sim, state=_advance(sim.state, sim.params, sim.system, n_steps))
+    k = _every(sim.system)
+    per_segment = checkpoint if isinstance(checkpoint, bool) else -(-int(checkpoint) // k)
+    seg = _segment(n_steps // k, per_segment)
+    every = k if seg else None
+    state = _evolve_jit(sim.state, sim.params, sim.system, n_steps, every=every, segment=seg)[0]
+    return dataclasses.replace(sim, state=state)
+
+
+def trajectory(sim: Simulation, n_steps: int, observe, *, every: int = 1, checkpoint=False):
+    """``n_steps`` steps, returning ``(sim, observations)``; pure and differentiable.
+
+    ``observe(state)`` (any pytree of arrays) is taken after every ``every``
+    steps and stacked along a new leading axis (``n_steps // every``
+    entries). Pass a named function, not a new lambda each call: it is part
+    of the compiled program's key. ``checkpoint`` as in :func:`advance`,
+    counted in records. No overflow handling: check ``state.nbrs.overflow``.
+    """
+    if every < 1 or n_steps % every:
+        raise ValueError(f"n_steps ({n_steps}) must be a positive multiple of every ({every}).")
+    _check_multiple(every, sim.system, "every")
+    seg = _segment(n_steps // every, checkpoint)
+    state, obs = _evolve_jit(
+        sim.state, sim.params, sim.system, n_steps, every=every, observe=observe, segment=seg
+    )
+    return dataclasses.replace(sim, state=state), obs
 
 
 def run(

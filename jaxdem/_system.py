@@ -36,6 +36,11 @@ class System(eqx.Module):
             over all particles (O(N x B)) instead of segment sums.
         gravity: :class:`jaxdem.Gravity` (self-gravity, point masses, how
             often the field is evaluated), or ``None``: uniform gravity only.
+        ensemble_axis: name of the ``vmap`` axis of an ensemble
+            (:class:`jaxdem.Ensemble` sets it), or ``None``. With it, the
+            neighbour-list rebuild is decided for all members at once (one
+            ``lax.cond`` on "any member needs it") instead of becoming a
+            per-member select that rebuilds every member every step.
     """
 
     neighbors: NeighborConfig
@@ -43,6 +48,7 @@ class System(eqx.Module):
     rotation: RotationSolver = RotationSolver()
     naive_reduction: bool = eqx.field(default=False, static=True)
     gravity: Gravity | None = None
+    ensemble_axis: str | None = eqx.field(default=None, static=True)
 
 
 class Params(eqx.Module):

@@ -1,0 +1,186 @@
+"""Ensembles: members equal single runs, one rebuild decision, shared reallocation, sharding."""
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.extend
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxdem as jd
+
+R = 0.004
+MAT = jd.Material(k_n=2e4, e_n=0.5, mu_s=0.4)
+
+
+def _lattice_sim(seed, dtype=None, gravity=(0.0, 0.0, -9.81), n=48):
+    """A loose jittered lattice above the floor of a box: falls into a pile."""
+    rng = np.random.default_rng(seed)
+    g = np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3)[:n]
+    pos = 0.02 + 0.012 * g + rng.uniform(-1e-3, 1e-3, g.shape)
+    walls = jd.box((0, 0, 0), (0.1, 0.1, 0.4), MAT)
+    return jd.Simulation.create(
+        pos, R, density=2500.0, material=MAT, walls=walls, gravity=gravity, dt=2e-5, dtype=dtype
+    )
+
+
+def test_members_follow_their_single_runs(x64):
+    sims = [_lattice_sim(s, np.float64) for s in range(3)]
+    ens = jd.Ensemble.stack(sims).run(1500, progress=False)
+    for i, sim in enumerate(sims):
+        alone = jd.advance(sim.with_neighbor_config(ens.system.neighbors), 1500)
+        member = ens.member(i)
+        np.testing.assert_allclose(member.state.pos, alone.state.pos, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(member.state.vel, alone.state.vel, rtol=0, atol=1e-11)
+        # The member rebuilt exactly when it needed to, not whenever another did.
+        assert int(member.state.nbrs.n_builds) + 1 == int(alone.state.nbrs.n_builds)
+    ke = ens.map(lambda s: s.state.kinetic_energy())
+    assert ke.shape == (3,)
+    np.testing.assert_allclose(ke[1], ens.member(1).state.kinetic_energy(), rtol=1e-12)
+
+
+def _primitives(jaxpr, out):
+    for eqn in jaxpr.eqns:
+        out.append(eqn.primitive.name)
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            _primitives(sub, out)
+    return out
+
+
+def test_rebuild_is_one_cond_for_the_ensemble_not_a_select():
+    sims = [_lattice_sim(s) for s in range(2)]
+    ens = jd.Ensemble.stack(sims)
+    from jaxdem._ensemble import _ensemble_evolve
+
+    jaxpr = jax.make_jaxpr(lambda s, p: _ensemble_evolve(s, p, ens.system, 4, 0))(
+        ens.state, ens.params
+    )
+    names = _primitives(jaxpr.jaxpr, [])
+    assert "cond" in names and "psum" in names
+
+    # Plain vmap of the single-run step turns the rebuild cond into a select.
+    single = jd.Ensemble.stack(sims).member(0).system
+    from jaxdem._runner import _evolve
+
+    plain = jax.make_jaxpr(
+        jax.vmap(lambda s, p: _evolve(s, p, single, 4)[0])
+    )(ens.state, ens.params)
+    assert "cond" not in _primitives(plain.jaxpr, [])
+
+
+def test_overflow_in_one_member_grows_all_and_redoes_the_chunk(x64):
+    # Member 0 floats (no gravity); member 1 falls into a pile and overflows the pair list.
+    floating = _lattice_sim(0, np.float64, gravity=(0.0, 0.0, 0.0))
+    falling = _lattice_sim(0, np.float64)
+    tight = jd.NeighborConfig(**{
+        **{f: getattr(floating.system.neighbors, f) for f in ("skin", "cell_size", "table_size",
+                                                               "backend", "periodic_box")},
+        "capacity": 2, "pair_capacity": 4, "wall_capacity": 64, "cell_capacity": 6,
+    })  # fmt: skip
+    sims = [s.with_neighbor_config(tight) for s in (floating, falling)]
+    ens = jd.Ensemble.stack(sims).run(6000, chunk=2000, progress=False)
+    cfg = ens.system.neighbors
+    assert cfg.pair_capacity > tight.pair_capacity
+    assert not bool(np.any(ens.state.nbrs.overflow))
+    assert int(ens.member(1).state.nbrs.n_pairs) > 4 >= int(ens.member(0).state.nbrs.n_pairs)
+    alone = jd.advance(falling.with_neighbor_config(cfg), 6000)
+    np.testing.assert_allclose(ens.member(1).state.pos, alone.state.pos, atol=1e-10)
+    np.testing.assert_allclose(ens.member(0).state.pos, floating.state.pos, atol=1e-12)
+
+
+def test_replicate_sets_parameters_per_member_and_checks_lengths():
+    sim = _lattice_sim(0)
+    mu = np.array([0.1, 0.5, 0.9])
+    ens = jd.Ensemble.replicate(sim, mu_s=mu)
+    assert ens.size == 3
+    np.testing.assert_allclose(ens.params.material.mu_s, mu, rtol=1e-6)
+    np.testing.assert_allclose(ens.params.walls.material.mu_s, np.repeat(mu[:, None], 5, 1),
+                               rtol=1e-6)  # fmt: skip
+    ens = jd.Ensemble.replicate(sim, **{"walls.material.e_n": [0.2, 0.3]})
+    np.testing.assert_allclose(ens.params.material.e_n, [0.5, 0.5])
+    with pytest.raises(ValueError, match="common length"):
+        jd.Ensemble.replicate(sim, mu_s=[0.1, 0.2], e_n=[0.3, 0.4, 0.5])
+    with pytest.raises(ValueError, match="unknown parameter 'material.mu_x'"):
+        jd.Ensemble.replicate(sim, **{"material.mu_x": [0.1]})
+
+
+def test_stack_rejects_members_of_different_structure():
+    a = _lattice_sim(0)
+    with pytest.raises(ValueError, match="same number of particles"):
+        jd.Ensemble.stack([a, _lattice_sim(1, n=40)])
+    b = jd.Simulation.create(
+        np.asarray(a.state.pos), R, density=2500.0, material=MAT, walls=a.params.walls,
+        dt=2e-5, rolling=True,
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="different System"):
+        jd.Ensemble.stack([a, b])
+    with pytest.raises(ValueError, match="evenly"):
+        jd.Ensemble.stack([a] * 3).shard(jax.devices() * 2)
+
+
+def test_grad_of_ensemble_equals_per_member_grads(x64):
+    """grad(vmap(f)) == vmap(grad(f)), through the ensemble's one-cond rebuild."""
+    sim = _lattice_sim(0, np.float64, n=16)
+    e_n = jnp.array([0.3, 0.6, 0.9])
+
+    def member_outcome(e):
+        s = sim.__class__(sim.state, jd.set_param(sim.params, "e_n", e), sim.system)
+        return jnp.sum(jd.advance(s, 4000).state.pos[:, 2])
+
+    def ensemble_outcome(es):
+        ens = jd.Ensemble.replicate(sim, e_n=es)
+        return jnp.sum(ens.advance(4000).state.pos[..., 2], axis=1)
+
+    per_member = jax.vmap(jax.grad(member_outcome))(e_n)
+    batched = jax.grad(lambda es: jnp.sum(ensemble_outcome(es)))(e_n)
+    vmapped = jax.grad(lambda es: jnp.sum(jax.vmap(member_outcome)(es)))(e_n)
+    one_by_one = np.array([float(jax.grad(member_outcome)(e)) for e in e_n])
+    assert np.all(one_by_one != 0)
+    np.testing.assert_allclose(per_member, one_by_one, rtol=1e-10)
+    np.testing.assert_allclose(batched, one_by_one, rtol=1e-10)
+    np.testing.assert_allclose(vmapped, one_by_one, rtol=1e-10)
+
+
+SHARDED = textwrap.dedent(
+    """
+    import json, sys
+    import numpy as np, jax
+    sys.path.insert(0, {tests!r})
+    from test_ensemble import _lattice_sim
+    import jaxdem as jd
+    assert len(jax.devices()) == 4, jax.devices()
+    ens = jd.Ensemble.stack([_lattice_sim(s) for s in range(8)])
+    plain = ens.run(1200, progress=False)
+    sharded = ens.shard().run(1200, progress=False)
+    spec = sharded.state.pos.sharding
+    out = dict(
+        devices=len(spec.device_set),
+        pos=float(np.max(np.abs(np.asarray(plain.state.pos) - np.asarray(sharded.state.pos)))),
+        vel=float(np.max(np.abs(np.asarray(plain.state.vel) - np.asarray(sharded.state.vel)))),
+        builds=np.asarray(plain.state.nbrs.n_builds).tolist(),
+        builds_sharded=np.asarray(sharded.state.nbrs.n_builds).tolist(),
+    )
+    print(json.dumps(out))
+    """
+)
+
+
+def test_sharded_ensemble_on_four_host_devices_equals_unsharded(tmp_path):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+               JAX_PLATFORMS="cpu")  # fmt: skip
+    script = SHARDED.format(tests=str(Path(__file__).parent))
+    done = subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    import json
+
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out["devices"] == 4
+    assert out["builds"] == out["builds_sharded"]
+    assert out["pos"] <= 1e-7 and out["vel"] <= 1e-5, out
