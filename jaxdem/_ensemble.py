@@ -31,8 +31,8 @@ from ._runner import (
     OVERLAP_FATAL,
     OVERLAP_WARN,
     _check_multiple,
-    _evolve,
     _every,
+    _evolve,
     _progress,
     _segment,
 )
@@ -91,7 +91,9 @@ class Ensemble(eqx.Module):
         )
         sims = [s if s.system.neighbors == cfg else s.with_neighbor_config(cfg) for s in sims]
         _check_same_shapes([(s.state, s.params) for s in sims])
-        state, params = jax.tree.map(lambda *xs: jnp.stack(xs), *[(s.state, s.params) for s in sims])
+        state, params = jax.tree.map(
+            lambda *xs: jnp.stack(xs), *[(s.state, s.params) for s in sims]
+        )
         system = dataclasses.replace(sims[0].system, ensemble_axis=AXIS)
         return cls(state=state, params=params, system=system)
 
@@ -373,4 +375,3 @@ def _check_same_shapes(trees) -> None:
                     f"member {i} but {np.shape(a)} in member 0; members need the same number "
                     "of particles, bodies and walls."
                 )
-

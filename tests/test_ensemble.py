@@ -67,9 +67,9 @@ def test_rebuild_is_one_cond_for_the_ensemble_not_a_select():
     single = jd.Ensemble.stack(sims).member(0).system
     from jaxdem._runner import _evolve
 
-    plain = jax.make_jaxpr(
-        jax.vmap(lambda s, p: _evolve(s, p, single, 4)[0])
-    )(ens.state, ens.params)
+    plain = jax.make_jaxpr(jax.vmap(lambda s, p: _evolve(s, p, single, 4)[0]))(
+        ens.state, ens.params
+    )
     assert "cond" not in _primitives(plain.jaxpr, [])
 
 
