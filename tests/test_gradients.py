@@ -1,0 +1,128 @@
+"""Reverse-mode gradients through trajectories (float64 against central differences).
+
+Three spheres on a floor that shakes vertically: one is launched with
+backspin (it slides, then rolls under rolling friction, and hits the second),
+one spins about the vertical (twisting friction), one rests against it. The
+contacts with the floor last the whole run, so the normal, tangential,
+rolling and twisting springs and their Coulomb caps all act on the outcome.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxdem as jd
+
+R = 0.005
+NAMES = ("k_n", "e_n", "e_t", "mu_s", "mu_r", "mu_t")
+THETA = (1e3, 0.6, 0.7, 0.3, 0.05, 0.1)
+V0 = 0.3
+AMPLITUDE = 1e-4
+
+
+def _sim():
+    mat = jd.Material(k_n=THETA[0], e_n=0.6, e_t=0.7, mu_s=0.3, mu_r=0.05, mu_t=0.1)
+    floor = jd.plane((0, 0, 0), (0, 0, 1), mat).oscillating((0, 0, AMPLITUDE), 100.0)
+    z = R - 1.3e-5  # resting overlap under gravity
+    pos = [[0, 0, z], [0.02, 5e-4, z], [0.02 + 2 * R - 1e-5, 1e-3, z]]
+    return jd.Simulation.create(
+        pos, R, density=2500.0, velocities=[[V0, 0, 0], [0, 0, 0], [0, 0, 0]],
+        spins=[[0, -20.0, 0], [0, 0, 15.0], [0, 0, 0]], material=mat, walls=floor,
+        gravity=(0, 0, -9.81), dt=1e-4, dtype=np.float64,
+    )  # fmt: skip
+
+
+WEIGHTS = np.random.default_rng(0).normal(size=(3, 3))
+
+
+def _outcome(sim, x, n_steps, checkpoint=False):
+    """A weighted sum of final positions, velocities and spins; ``x`` = 6 params, v0, amplitude."""
+    params = sim.params
+    for name, value in zip(NAMES, x[:6], strict=True):
+        params = jd.set_param(params, name, value)
+    params = jd.set_param(params, "walls.amplitude", jnp.stack([0.0, 0.0, x[7]])[None])
+    state = sim.state
+    state = state.__class__(**{**vars(state), "vel": state.vel.at[0, 0].set(x[6])})
+    out = jd.advance(jd.Simulation(state, params, sim.system), n_steps, checkpoint=checkpoint)
+    s = out.state
+    w = jnp.asarray(WEIGHTS)
+    return 100 * jnp.sum(w * s.pos) + jnp.sum(w * s.vel) + 1e-3 * jnp.sum(w * s.spin)
+
+
+X0 = np.array(THETA + (V0, AMPLITUDE))
+LABELS = NAMES + ("initial velocity", "wall amplitude")
+
+
+@pytest.fixture(scope="module")
+def sim():
+    previous = jax.config.read("jax_enable_x64")
+    jax.config.update("jax_enable_x64", True)
+    try:
+        yield _sim()
+    finally:
+        jax.config.update("jax_enable_x64", previous)
+
+
+def test_gradients_match_central_differences(x64, sim):
+    f = jax.jit(lambda x: _outcome(sim, x, 2000))
+    x0 = jnp.asarray(X0)
+    grad = np.asarray(jax.grad(f)(x0))
+    final = jd.advance(sim, 2000).state
+    assert int(final.nbrs.n_builds) > 10  # neighbour lists were rebuilt along the way
+    assert int(final.diagnostics.n_wall_contacts) == 3  # floor contacts lasted throughout
+    for i, label in enumerate(LABELS):
+        h = 1e-6 * X0[i]
+        e = np.zeros_like(X0)
+        e[i] = h
+        fd = (float(f(x0 + e)) - float(f(x0 - e))) / (2 * h)
+        assert fd != 0, label
+        assert abs(grad[i] - fd) <= 1e-4 * abs(fd), f"d/d{label}: grad {grad[i]} vs FD {fd}"
+
+
+def test_checkpointed_gradients_equal_plain_and_jit_equals_no_jit(x64, sim):
+    x0 = jnp.asarray(X0)
+    plain = np.asarray(jax.grad(lambda x: _outcome(sim, x, 600))(x0))
+    # Segments of 7 steps: 85 checkpointed segments and a remainder of 5 steps.
+    ck = np.asarray(jax.grad(lambda x: _outcome(sim, x, 600, 7))(x0))
+    np.testing.assert_allclose(ck, plain, rtol=1e-12, atol=0)
+    jitted = np.asarray(jax.jit(jax.grad(lambda x: _outcome(sim, x, 2)))(x0))
+    with jax.disable_jit():  # every primitive eagerly, op by op
+        eager = np.asarray(jax.grad(lambda x: _outcome(sim, x, 2))(x0))
+    np.testing.assert_allclose(eager, jitted, rtol=1e-9, atol=1e-15 * np.abs(jitted).max())
+
+
+@pytest.mark.slow
+def test_gradient_through_ten_thousand_steps_with_checkpointing(x64, sim):
+    """1e4 steps (1 s: the slide, the collision, rolling to rest), sqrt(n) checkpoints."""
+    f = jax.jit(lambda x: _outcome(sim, x, 10_000, checkpoint=True))
+    x0 = jnp.asarray(X0)
+    grad = np.asarray(jax.grad(f)(x0))
+    assert np.all(np.isfinite(grad))
+    for i in (3, 4):  # mu_s, mu_r
+        h = 1e-6 * X0[i]
+        e = np.zeros_like(X0)
+        e[i] = h
+        fd = (float(f(x0 + e)) - float(f(x0 - e))) / (2 * h)
+        assert abs(grad[i] - fd) <= 1e-4 * abs(fd), f"d/d{LABELS[i]}: {grad[i]} vs {fd}"
+
+
+@pytest.mark.parametrize("friction", ["cundall", pytest.param("reset", marks=pytest.mark.slow)])
+def test_gradients_finite_at_contact_onset_and_at_rest(x64, friction):
+    """A sphere exactly touching the floor (overlap 0) at rest: every gradient is finite."""
+    mat = jd.Material(k_n=1e3, e_n=0.5, e_t=0.5, mu_s=0.3, mu_r=0.1, mu_t=0.1)
+    sim = jd.Simulation.create(
+        [[0, 0, R], [3 * R, 0, R]], R, density=2500.0, material=mat,
+        walls=jd.plane((0, 0, 0), (0, 0, 1), mat), dt=1e-4, friction=friction,
+        dtype=np.float64,
+    )  # fmt: skip
+
+    def f(theta):
+        params = sim.params
+        for name, value in zip(NAMES, theta, strict=True):
+            params = jd.set_param(params, name, value)
+        s = jd.advance(jd.Simulation(sim.state, params, sim.system), 5).state
+        return jnp.sum(s.pos) + jnp.sum(s.spin)
+
+    grad = np.asarray(jax.grad(f)(jnp.asarray(THETA)))
+    assert np.all(np.isfinite(grad)), grad
