@@ -43,6 +43,14 @@ _EXPORTS = {
     "Ensemble": "_ensemble",
     "set_param": "_ensemble",
     "get_param": "_ensemble",
+    "calibrate": "_calibrate",
+    "Calibration": "_calibrate",
+    "Interval": "_calibrate",
+    "Positive": "_calibrate",
+    "Unbounded": "_calibrate",
+    "Case": "_cases",
+    "rebound_case": "_cases",
+    "runout_case": "_cases",
     # gravity
     "Gravity": "_gravity",
     "PointMasses": "_gravity",
@@ -85,6 +93,8 @@ def __dir__():
 
 
 if TYPE_CHECKING:  # for type checkers and IDEs
+    from ._calibrate import Calibration, Interval, Positive, Unbounded, calibrate
+    from ._cases import Case, rebound_case, runout_case
     from ._checkpoint import load_simulation, save_simulation
     from ._contact import ContactHistory, ContactModel
     from ._demparams import (

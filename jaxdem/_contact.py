@@ -42,12 +42,21 @@ class ContactModel(eqx.Module):
         clip_attractive: clip the normal force at zero when the dashpot would
             make it attractive near separation. Off by default, so a binary
             collision returns exactly ``e_n`` (physics.md Sect. 2).
+        smooth_onset: limit the normal dashpot to ``C_n x / dt`` (it can do no
+            more than the overlap allows in one step), so the force rises
+            continuously from zero at contact onset and falls to zero at
+            separation. Off by default. Turn it on to differentiate outcomes
+            through collisions: with the plain dashpot the force jumps to
+            ``C_n |u_n|`` at the first overlapping step, so an outcome is a
+            sawtooth in any parameter that shifts when a contact starts, and
+            its gradient (the sawtooth's slope) is biased. See docs/gradients.md.
     """
 
     friction: Literal["cundall", "reset"] = eqx.field(default="cundall", static=True)
     rolling: bool = eqx.field(default=False, static=True)
     twisting: bool = eqx.field(default=False, static=True)
     clip_attractive: bool = eqx.field(default=False, static=True)
+    smooth_onset: bool = eqx.field(default=False, static=True)
 
     def __check_init__(self):
         if self.friction not in ("cundall", "reset"):
@@ -111,7 +120,7 @@ def _carry(vec: V3, n_hat: V3, angle) -> V3:
     length_sq = V.norm_sq(vec)
     projected = V.project_tangent(vec, n_hat)
     turned = projected + V.cross(n_hat, projected) * angle
-    scale = jnp.sqrt(V.safe_div(length_sq, V.norm_sq(turned)))
+    scale = V.safe_sqrt(V.safe_div(length_sq, V.norm_sq(turned)))
     return turned * scale
 
 
@@ -154,7 +163,11 @@ def contact_law(
     # Normal spring-dashpot; C_n from e_n and the pair's reduced mass.
     sqrt_km = jnp.sqrt(mat.k_n * geom.mass)
     c_n = damping_factor(mat.e_n) * sqrt_km
-    f_n_mag = mat.k_n * x - c_n * u_dot_n  # > 0 is repulsive (along -n_hat on p)
+    damping = c_n * u_dot_n
+    if model.smooth_onset:
+        limit = c_n * jnp.maximum(x, 0.0) / dt
+        damping = jnp.clip(damping, -limit, limit)
+    f_n_mag = mat.k_n * x - damping  # > 0 is repulsive (along -n_hat on p)
     if model.clip_attractive:
         f_n_mag = jnp.maximum(f_n_mag, 0.0)
 

@@ -163,6 +163,7 @@ class Simulation(eqx.Module):
         rolling: bool | None = None,
         twisting: bool | None = None,
         clip_attractive: bool = False,
+        smooth_onset: bool = False,
         body_ids=None,
         rotation: str = "tsit5",
         self_gravity=None,
@@ -229,6 +230,7 @@ class Simulation(eqx.Module):
             rolling=uses("mu_r") if rolling is None else rolling,
             twisting=uses("mu_t") if twisting is None else twisting,
             clip_attractive=clip_attractive,
+            smooth_onset=smooth_onset,
         )
         r_max = float(np.max(np.asarray(state.radius)))
         skin = 0.2 * r_max if skin is None else float(skin)

@@ -80,11 +80,19 @@ def norm_sq(a: V3):
     return dot(a, a)
 
 
+def safe_sqrt(x):
+    """``sqrt(x)`` for ``x >= 0``, with a zero (not infinite) derivative at 0 (double-``where``).
+
+    Finite in forward and reverse mode alike: plain ``sqrt`` gives
+    ``0.5 / sqrt(0) * 0 = NaN`` when a zero tangent passes through it.
+    """
+    positive = x > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+
+
 def safe_norm(a: V3):
     """``|a|`` with a finite (zero) gradient at ``a = 0`` (double-``where``)."""
-    sq = norm_sq(a)
-    positive = sq > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+    return safe_sqrt(norm_sq(a))
 
 
 def safe_div(num, den):

@@ -1,0 +1,297 @@
+"""Fitting parameters to measurements by gradient descent (optax), with uncertainties.
+
+:func:`calibrate` minimises the least-squares misfit
+
+    L(p) = 1/2 sum_i ((model(p)_i - measured_i) / sigma_i)^2
+
+over named parameters ``p``, each kept inside its bounds by a smooth
+bijection from an unconstrained variable (:class:`Interval`,
+:class:`Positive`). The optimiser is any ``optax`` transformation (default:
+L-BFGS with a zoom line search); the gradient is ``jax.grad`` through the
+whole simulation. At the optimum the Gauss-Newton approximation of the
+Hessian, ``H = J^T J`` with ``J = d residuals / d p``, gives the covariance
+``s^2 H^-1`` (``s^2 = 2 L / (m - n)`` when ``sigma`` is not given, else 1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+__all__ = ["calibrate", "Calibration", "Interval", "Positive", "Unbounded"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Interval:
+    """``lo < p < hi`` (``hi`` may be reached only in the limit): ``p = lo + (hi-lo) sigmoid(u)``."""
+
+    lo: float
+    hi: float
+
+    def __post_init__(self):
+        if not self.hi > self.lo:
+            raise ValueError(f"Interval needs hi > lo, got ({self.lo}, {self.hi}).")
+
+    def forward(self, u):
+        return self.lo + (self.hi - self.lo) * jax.nn.sigmoid(u)
+
+    def inverse(self, p):
+        s = (p - self.lo) / (self.hi - self.lo)
+        return jnp.log(s) - jnp.log1p(-s)
+
+    def contains(self, p) -> bool:
+        return self.lo < p < self.hi
+
+
+@dataclasses.dataclass(frozen=True)
+class Positive:
+    """``p > lo`` (default 0): ``p = lo + scale softplus(u)``, ``scale`` sets the unit step."""
+
+    lo: float = 0.0
+    scale: float = 1.0
+
+    def forward(self, u):
+        return self.lo + self.scale * jax.nn.softplus(u)
+
+    def inverse(self, p):
+        y = (p - self.lo) / self.scale
+        return y + jnp.log(-jnp.expm1(-y))  # softplus^-1, stable for large y
+
+    def contains(self, p) -> bool:
+        return p > self.lo
+
+
+@dataclasses.dataclass(frozen=True)
+class Unbounded:
+    """No bound: ``p = scale u``."""
+
+    scale: float = 1.0
+
+    def forward(self, u):
+        return self.scale * u
+
+    def inverse(self, p):
+        return p / self.scale
+
+    def contains(self, p) -> bool:
+        return math.isfinite(p)
+
+
+def _transform(bound):
+    if bound is None:
+        return Unbounded()
+    if isinstance(bound, Interval | Positive | Unbounded):
+        return bound
+    if isinstance(bound, tuple) and len(bound) == 2:
+        lo, hi = bound
+        if hi is None or hi == math.inf:
+            return Positive(lo=float(lo))
+        return Interval(float(lo), float(hi))
+    raise ValueError(
+        f"bound {bound!r}: give (lo, hi), (lo, None), jaxdem.Interval, jaxdem.Positive or None."
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class Calibration:
+    """Result of :func:`calibrate`.
+
+    Attributes:
+        params: fitted values by name.
+        std: one-sigma uncertainties from the Gauss-Newton covariance.
+        covariance: ``(n, n)`` in the order of ``names``.
+        names: parameter names.
+        loss_history: loss at every iteration (the start first).
+        param_history: ``(iterations + 1, n)`` parameters along the way.
+        residuals: ``(model - measured) / sigma`` at the optimum.
+        iterations: optimiser steps taken.
+        converged: whether the tolerance was met before ``max_iter``.
+        wall_s: wall time [s].
+    """
+
+    params: dict
+    std: dict
+    covariance: np.ndarray
+    names: tuple
+    loss_history: np.ndarray
+    param_history: np.ndarray
+    residuals: np.ndarray
+    iterations: int
+    converged: bool
+    wall_s: float
+
+    def relative_error(self, truth: Mapping[str, float]) -> dict:
+        """``|fitted - truth| / |truth|`` by name."""
+        return {k: abs(self.params[k] - float(v)) / abs(float(v)) for k, v in truth.items()}
+
+    def plot(self, ax=None):
+        """The loss history (log scale) on ``ax`` (a new figure by default)."""
+        import matplotlib.pyplot as plt
+
+        if ax is None:
+            _, ax = plt.subplots(figsize=(5, 3.5))
+        ax.semilogy(self.loss_history, "o-")
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("loss")
+        return ax
+
+    def __repr__(self) -> str:
+        rows = [
+            f"  {k:>12s} = {self.params[k]:.6g} +/- {self.std[k]:.2g}" for k in self.names
+        ]
+        state = "converged" if self.converged else "not converged"
+        return (
+            f"Calibration({state} in {self.iterations} iterations, loss "
+            f"{self.loss_history[-1]:.3g}, {self.wall_s:.1f} s)\n" + "\n".join(rows)
+        )
+
+
+def calibrate(
+    model: Callable[[dict], jax.Array],
+    measured,
+    initial: Mapping[str, float],
+    *,
+    bounds: Mapping | None = None,
+    sigma=None,
+    optimizer: optax.GradientTransformation | None = None,
+    max_iter: int = 50,
+    rtol: float = 1e-7,
+    gtol: float = 1e-9,
+    callback: Callable[[int, dict, float], None] | None = None,
+) -> Calibration:
+    """Fit the parameters of ``model`` to ``measured`` by least squares.
+
+    Args:
+        model: ``model(params) -> prediction`` with ``params`` a dict of
+            scalars (the names of ``initial``) and a prediction of the shape
+            of ``measured``; it must be differentiable (build it from
+            :func:`jaxdem.advance` / :func:`jaxdem.trajectory` and
+            :func:`jaxdem.set_param`).
+        measured: the measurements.
+        initial: starting values by name (must lie inside the bounds).
+        bounds: per name, ``(lo, hi)``, ``(lo, None)``, an :class:`Interval`,
+            :class:`Positive` or ``None`` (unbounded); by default unbounded.
+        sigma: measurement uncertainty (scalar or like ``measured``); default
+            the RMS of ``measured``, i.e. relative residuals.
+        optimizer: an ``optax`` transformation; default ``optax.lbfgs()``.
+            Transformations that need the value (line searches) get it.
+        max_iter: most optimiser steps.
+        rtol: stop when the loss changes by less than ``rtol`` (relative)
+            and the parameters by less than ``rtol`` (relative) in a step.
+        gtol: stop when the gradient norm (unconstrained) is below ``gtol``.
+        callback: ``callback(iteration, params, loss)`` after every step.
+    """
+    t0 = time.perf_counter()
+    names = tuple(initial)
+    if not names:
+        raise ValueError("calibrate: give at least one parameter in initial.")
+    bounds = dict(bounds or {})
+    unknown = set(bounds) - set(names)
+    if unknown:
+        raise ValueError(f"calibrate: bounds for {sorted(unknown)} which are not in initial.")
+    transforms = [_transform(bounds.get(k)) for k in names]
+    for k, tr in zip(names, transforms, strict=True):
+        if not tr.contains(float(initial[k])):
+            raise ValueError(f"calibrate: initial {k} = {initial[k]} lies outside its bounds {tr}.")
+    measured = jnp.asarray(measured)
+    sigma_given = sigma is not None
+    if sigma is None:
+        sigma = jnp.sqrt(jnp.mean(measured**2))
+        if not float(sigma) > 0:
+            sigma = jnp.asarray(1.0, measured.dtype)
+    sigma = jnp.broadcast_to(jnp.asarray(sigma, measured.dtype), measured.shape)
+    dtype = measured.dtype
+
+    def physical(u):
+        return {k: tr.forward(u[i]) for i, (k, tr) in enumerate(zip(names, transforms, strict=True))}
+
+    def residuals_of(p: dict):
+        pred = jnp.asarray(model(p))
+        if pred.shape != measured.shape:
+            raise ValueError(
+                f"calibrate: model returned shape {pred.shape}, measured has {measured.shape}."
+            )
+        return (pred - measured) / sigma
+
+    def loss(u):
+        r = residuals_of(physical(u))
+        return 0.5 * jnp.sum(r**2)
+
+    u = jnp.asarray([tr.inverse(float(initial[k])) for k, tr in zip(names, transforms, strict=True)],
+                    dtype)  # fmt: skip
+    opt = optimizer if optimizer is not None else optax.lbfgs()
+    opt_state = opt.init(u)
+    value_and_grad = optax.value_and_grad_from_state(loss)
+
+    @jax.jit
+    def iterate(u, opt_state):
+        value, grad = value_and_grad(u, state=opt_state)
+        updates, opt_state = opt.update(grad, opt_state, u, value=value, grad=grad, value_fn=loss)
+        return optax.apply_updates(u, updates), opt_state, value, grad
+
+    def as_floats(u):
+        return {k: float(v) for k, v in physical(u).items()}
+
+    losses, history = [], [as_floats(u)]
+    converged = False
+    it = 0
+    for it in range(1, max_iter + 1):
+        u_new, opt_state, value, grad = iterate(u, opt_state)
+        value = float(value)
+        if not np.isfinite(value) or not np.all(np.isfinite(np.asarray(u_new))):
+            raise FloatingPointError(
+                f"calibrate: the loss or parameters became non-finite at iteration {it} (from "
+                f"{history[-1]}); check the model at these values or tighten the bounds."
+            )
+        losses.append(value)
+        step = np.abs(np.asarray(u_new) - np.asarray(u))
+        u = u_new
+        history.append(as_floats(u))
+        if callback is not None:
+            callback(it, history[-1], value)
+        small_step = np.all(step <= rtol * np.maximum(np.abs(np.asarray(u)), 1.0))
+        flat = len(losses) > 1 and abs(losses[-2] - losses[-1]) <= rtol * max(losses[-2], 1e-300)
+        if float(jnp.linalg.norm(grad)) <= gtol or (small_step and flat):
+            converged = True
+            break
+    p_opt = physical(u)
+    r = residuals_of(p_opt)
+    losses.append(float(0.5 * jnp.sum(r**2)))
+    cov = _gauss_newton_covariance(
+        residuals_of, p_opt, names, losses[-1], r.size, sigma_given=sigma_given
+    )
+    std = {k: float(np.sqrt(max(cov[i, i], 0.0))) for i, k in enumerate(names)}
+    return Calibration(
+        params={k: float(v) for k, v in p_opt.items()},
+        std=std,
+        covariance=cov,
+        names=names,
+        loss_history=np.asarray(losses),
+        param_history=np.asarray([[h[k] for k in names] for h in history]),
+        residuals=np.asarray(r),
+        iterations=it,
+        converged=converged,
+        wall_s=time.perf_counter() - t0,
+    )
+
+
+def _gauss_newton_covariance(residuals_of, p_opt, names, loss, m, *, sigma_given):
+    """``s^2 (J^T J)^-1`` with ``J = d r / d p`` at the optimum (pseudo-inverse if singular)."""
+    vec = jnp.stack([p_opt[k] for k in names])
+
+    def r_of(v):
+        return residuals_of({k: v[i] for i, k in enumerate(names)}).ravel()
+
+    jac = jax.jacfwd(r_of)(vec) if len(names) < m else jax.jacrev(r_of)(vec)
+    jac = np.asarray(jac, np.float64)
+    h = jac.T @ jac
+    dof = m - len(names)
+    s2 = 2.0 * loss / dof if (not sigma_given and dof > 0) else 1.0
+    return s2 * np.linalg.pinv(h)
