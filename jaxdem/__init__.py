@@ -43,6 +43,8 @@ _EXPORTS = {
     "Ensemble": "_ensemble",
     "set_param": "_ensemble",
     "get_param": "_ensemble",
+    "sweep": "_ensemble",
+    "Sweep": "_ensemble",
     "calibrate": "_calibrate",
     "Calibration": "_calibrate",
     "Interval": "_calibrate",
@@ -103,7 +105,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs
         check_parameters,
         suggest_parameters,
     )
-    from ._ensemble import Ensemble, get_param, set_param
+    from ._ensemble import Ensemble, Sweep, get_param, set_param, sweep
     from ._errors import JaxdemWarning, OverlapError, OverlapWarning, SimulationError
     from ._gravity import (
         G_SI,

@@ -16,6 +16,7 @@ Hessian, ``H = J^T J`` with ``J = d residuals / d p``, gives the covariance
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -26,6 +27,8 @@ import numpy as np
 import optax
 
 __all__ = ["calibrate", "Calibration", "Interval", "Positive", "Unbounded"]
+
+FORWARD_MAX = 8  # mode="auto" takes forward-mode gradients up to this many parameters
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,15 +87,21 @@ class Unbounded:
         return math.isfinite(p)
 
 
-def _transform(bound):
+def _transform(bound, start: float):
+    """The transform of a bound; tuples and ``None`` get the scale of ``start``.
+
+    Scaling by the starting value makes a unit step of every unconstrained
+    variable a relative change of its parameter of order one, so parameters
+    of very different sizes are equally well conditioned for the optimiser.
+    """
     if bound is None:
-        return Unbounded()
+        return Unbounded(scale=abs(start) or 1.0)
     if isinstance(bound, Interval | Positive | Unbounded):
         return bound
     if isinstance(bound, tuple) and len(bound) == 2:
         lo, hi = bound
         if hi is None or hi == math.inf:
-            return Positive(lo=float(lo))
+            return Positive(lo=float(lo), scale=abs(start - float(lo)) or 1.0)
         return Interval(float(lo), float(hi))
     raise ValueError(
         f"bound {bound!r}: give (lo, hi), (lo, None), jaxdem.Interval, jaxdem.Positive or None."
@@ -143,9 +152,7 @@ class Calibration:
         return ax
 
     def __repr__(self) -> str:
-        rows = [
-            f"  {k:>12s} = {self.params[k]:.6g} +/- {self.std[k]:.2g}" for k in self.names
-        ]
+        rows = [f"  {k:>12s} = {self.params[k]:.6g} +/- {self.std[k]:.2g}" for k in self.names]
         state = "converged" if self.converged else "not converged"
         return (
             f"Calibration({state} in {self.iterations} iterations, loss "
@@ -164,7 +171,9 @@ def calibrate(
     max_iter: int = 50,
     rtol: float = 1e-7,
     gtol: float = 1e-9,
+    atol: float | None = None,
     callback: Callable[[int, dict, float], None] | None = None,
+    mode: str = "auto",
 ) -> Calibration:
     """Fit the parameters of ``model`` to ``measured`` by least squares.
 
@@ -186,7 +195,15 @@ def calibrate(
         rtol: stop when the loss changes by less than ``rtol`` (relative)
             and the parameters by less than ``rtol`` (relative) in a step.
         gtol: stop when the gradient norm (unconstrained) is below ``gtol``.
+        atol: stop when the RMS residual (in units of ``sigma``) is below
+            ``atol``: the model matches the data; default ``100 eps`` of the
+            dtype (1.2e-5 in float32), below which rounding decides the loss.
         callback: ``callback(iteration, params, loss)`` after every step.
+        mode: how the gradient is taken: ``"forward"`` (one forward-mode
+            pass with one tangent per parameter, memory independent of the
+            trajectory length), ``"reverse"`` (``jax.grad``; use
+            ``checkpoint=`` in the model for long runs) or ``"auto"``
+            (forward for up to 8 parameters).
     """
     t0 = time.perf_counter()
     names = tuple(initial)
@@ -196,7 +213,7 @@ def calibrate(
     unknown = set(bounds) - set(names)
     if unknown:
         raise ValueError(f"calibrate: bounds for {sorted(unknown)} which are not in initial.")
-    transforms = [_transform(bounds.get(k)) for k in names]
+    transforms = [_transform(bounds.get(k), float(initial[k])) for k in names]
     for k, tr in zip(names, transforms, strict=True):
         if not tr.contains(float(initial[k])):
             raise ValueError(f"calibrate: initial {k} = {initial[k]} lies outside its bounds {tr}.")
@@ -210,7 +227,9 @@ def calibrate(
     dtype = measured.dtype
 
     def physical(u):
-        return {k: tr.forward(u[i]) for i, (k, tr) in enumerate(zip(names, transforms, strict=True))}
+        return {
+            k: tr.forward(u[i]) for i, (k, tr) in enumerate(zip(names, transforms, strict=True))
+        }
 
     def residuals_of(p: dict):
         pred = jnp.asarray(model(p))
@@ -220,21 +239,49 @@ def calibrate(
             )
         return (pred - measured) / sigma
 
-    def loss(u):
-        r = residuals_of(physical(u))
+    def residuals_u(u):
+        return residuals_of(physical(u)).ravel()
+
+    if mode not in ("auto", "forward", "reverse"):
+        raise ValueError(f"calibrate: mode must be 'auto', 'forward' or 'reverse', got {mode!r}.")
+    forward = mode == "forward" or (mode == "auto" and len(names) <= FORWARD_MAX)
+
+    def plain_loss(u):
+        r = residuals_u(u)
         return 0.5 * jnp.sum(r**2)
+
+    if forward:
+        # dL/du = J^T r with the Jacobian J from one batched forward-mode pass
+        # (n tangents): for a few parameters this is cheaper to run and to compile
+        # than reverse mode, and needs no memory for the trajectory.
+        loss = jax.custom_vjp(plain_loss)
+
+        def loss_fwd(u):
+            r, jac = _value_and_jacfwd(residuals_u, u)
+            return 0.5 * jnp.sum(r**2), jac.T @ r
+
+        loss.defvjp(loss_fwd, lambda grad, ct: (ct * grad,))
+    else:
+        loss = plain_loss
 
     u = jnp.asarray([tr.inverse(float(initial[k])) for k, tr in zip(names, transforms, strict=True)],
                     dtype)  # fmt: skip
     opt = optimizer if optimizer is not None else optax.lbfgs()
+    atol = 100 * float(jnp.finfo(dtype).eps) if atol is None else float(atol)
+    m = int(measured.size)
     opt_state = opt.init(u)
     value_and_grad = optax.value_and_grad_from_state(loss)
 
-    @jax.jit
     def iterate(u, opt_state):
         value, grad = value_and_grad(u, state=opt_state)
         updates, opt_state = opt.update(grad, opt_state, u, value=value, grad=grad, value_fn=loss)
         return optax.apply_updates(u, updates), opt_state, value, grad
+
+    # Give the initial state the types of an updated one (optax starts some leaves
+    # weakly typed), so the first step's compilation serves all the others.
+    shapes = jax.eval_shape(iterate, u, opt_state)[1]
+    opt_state = jax.tree.map(lambda x, s: jnp.asarray(x, s.dtype), opt_state, shapes)
+    iterate = jax.jit(iterate)
 
     def as_floats(u):
         return {k: float(v) for k, v in physical(u).items()}
@@ -258,7 +305,8 @@ def calibrate(
             callback(it, history[-1], value)
         small_step = np.all(step <= rtol * np.maximum(np.abs(np.asarray(u)), 1.0))
         flat = len(losses) > 1 and abs(losses[-2] - losses[-1]) <= rtol * max(losses[-2], 1e-300)
-        if float(jnp.linalg.norm(grad)) <= gtol or (small_step and flat):
+        fits = np.sqrt(2.0 * value / m) <= atol
+        if fits or float(jnp.linalg.norm(grad)) <= gtol or (small_step and flat):
             converged = True
             break
     p_opt = physical(u)
@@ -282,6 +330,14 @@ def calibrate(
     )
 
 
+def _value_and_jacfwd(f, x):
+    """``f(x)`` and its Jacobian ``(m, n)`` from ``n`` batched JVPs."""
+    push = functools.partial(jax.jvp, f, (x,))
+    basis = jnp.eye(x.size, dtype=x.dtype)
+    y, jac = jax.vmap(lambda t: push((t,)), out_axes=(None, 1))(basis)
+    return y, jac
+
+
 def _gauss_newton_covariance(residuals_of, p_opt, names, loss, m, *, sigma_given):
     """``s^2 (J^T J)^-1`` with ``J = d r / d p`` at the optimum (pseudo-inverse if singular)."""
     vec = jnp.stack([p_opt[k] for k in names])
@@ -289,7 +345,7 @@ def _gauss_newton_covariance(residuals_of, p_opt, names, loss, m, *, sigma_given
     def r_of(v):
         return residuals_of({k: v[i] for i, k in enumerate(names)}).ravel()
 
-    jac = jax.jacfwd(r_of)(vec) if len(names) < m else jax.jacrev(r_of)(vec)
+    jac = jax.jit(lambda v: _value_and_jacfwd(r_of, v)[1])(vec)
     jac = np.asarray(jac, np.float64)
     h = jac.T @ jac
     dof = m - len(names)

@@ -157,7 +157,7 @@ def runout_case(
     sim = Simulation.create(
         [[0.0, 0.0, radius - rest]], radius, density=2500.0, velocities=[[speed, 0.0, 0.0]],
         material=mat, walls=plane((0, 0, 0), (0, 0, 1), mat), gravity=(0, 0, -G), dt=dt,
-        rolling=True, dtype=dtype,
+        rolling=True, neighbor_backend="brute", dtype=dtype,
     )  # fmt: skip
     n_steps = int(round(duration / dt))
     every = n_steps // samples
@@ -167,7 +167,7 @@ def runout_case(
         return state.pos[0, 0]
 
     def model(p):
-        return trajectory(_with(sim, p), n_steps, observe, every=every, checkpoint=True)[1]
+        return trajectory(_with(sim, p), n_steps, observe, every=every)[1]
 
     truth = {"mu_s": mu_s, "mu_r": mu_r}
     measured = np.asarray(jax.jit(model)(truth))

@@ -40,7 +40,7 @@ from ._simulation import Simulation, grow, resize_state
 from ._state import State
 from ._system import Params, System
 
-__all__ = ["Ensemble", "set_param", "get_param", "AXIS"]
+__all__ = ["Ensemble", "Sweep", "sweep", "set_param", "get_param", "AXIS"]
 
 AXIS = "ensemble"
 _CAPACITIES = ("capacity", "pair_capacity", "wall_capacity", "cell_capacity")
@@ -375,3 +375,64 @@ def _check_same_shapes(trees) -> None:
                     f"member {i} but {np.shape(a)} in member 0; members need the same number "
                     "of particles, bodies and walls."
                 )
+
+
+# -- sweeps -------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Sweep:
+    """Outcomes of one simulation per value of a parameter (:func:`sweep`).
+
+    Attributes:
+        name: the parameter swept.
+        values: ``(M,)`` its values.
+        outcomes: the observable per member, stacked along axis 0.
+        ensemble: the final :class:`Ensemble`.
+    """
+
+    name: str
+    values: np.ndarray
+    outcomes: object
+    ensemble: Ensemble
+
+    def plot(self, ax=None, label: str | None = None, **style):
+        """The outcome against the parameter (scalar outcomes), on ``ax`` or a new figure."""
+        import matplotlib.pyplot as plt
+
+        y = np.asarray(self.outcomes)
+        if y.ndim != 1:
+            raise ValueError(f"Sweep.plot draws scalar outcomes; these have shape {y.shape[1:]}.")
+        if ax is None:
+            _, ax = plt.subplots(figsize=(5, 3.5))
+        ax.plot(self.values, y, **({"marker": "o"} | style))
+        ax.set_xlabel(self.name)
+        if label:
+            ax.set_ylabel(label)
+        return ax
+
+
+def sweep(
+    sim: Simulation,
+    name: str,
+    values,
+    n_steps: int,
+    observable: Callable[[Simulation], object],
+    *,
+    chunk: int | None = None,
+    shard: bool = False,
+    progress: bool = False,
+) -> Sweep:
+    """Run ``sim`` once per value of parameter ``name``, all in one ensemble.
+
+    ``observable(member)`` (e.g. ``lambda s: s.state.pos[:, 2].max()``) is
+    evaluated on every final member at once (``Ensemble.map``). ``shard``
+    splits the members over all devices. Example::
+
+        res = jd.sweep(sim, "mu_s", np.linspace(0.1, 0.9, 8), 20_000, heap_height)
+        res.plot()
+    """
+    values = np.asarray(values, dtype=np.float64)
+    ens = Ensemble.replicate(sim, **{name: values})
+    if shard:
+        ens = ens.shard()
+    ens = ens.run(n_steps, chunk=chunk, progress=progress)
+    return Sweep(name=name, values=values, outcomes=ens.map(observable), ensemble=ens)

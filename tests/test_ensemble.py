@@ -184,3 +184,15 @@ def test_sharded_ensemble_on_four_host_devices_equals_unsharded(tmp_path):
     assert out["devices"] == 4
     assert out["builds"] == out["builds_sharded"]
     assert out["pos"] <= 1e-7 and out["vel"] <= 1e-5, out
+
+
+def test_sweep_returns_one_outcome_per_value_and_plots(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    sim = _lattice_sim(0, n=16)
+    res = jd.sweep(sim, "e_n", [0.2, 0.9], 4000, lambda s: s.state.kinetic_energy())
+    assert res.outcomes.shape == (2,)
+    assert float(res.outcomes[0]) < float(res.outcomes[1])  # more damping, less energy left
+    res.plot(label="KE [J]").figure.savefig(tmp_path / "sweep.png")
+    assert (tmp_path / "sweep.png").stat().st_size > 0
