@@ -33,7 +33,7 @@ FORWARD_MAX = 8  # mode="auto" takes forward-mode gradients up to this many para
 
 @dataclasses.dataclass(frozen=True)
 class Interval:
-    """``lo < p < hi`` (``hi`` may be reached only in the limit): ``p = lo + (hi-lo) sigmoid(u)``."""
+    """``lo < p < hi`` (the ends only in the limit): ``p = lo + (hi - lo) sigmoid(u)``."""
 
     lo: float
     hi: float
@@ -264,8 +264,8 @@ def calibrate(
     else:
         loss = plain_loss
 
-    u = jnp.asarray([tr.inverse(float(initial[k])) for k, tr in zip(names, transforms, strict=True)],
-                    dtype)  # fmt: skip
+    pairs = zip(names, transforms, strict=True)
+    u = jnp.asarray([tr.inverse(float(initial[k])) for k, tr in pairs], dtype)
     opt = optimizer if optimizer is not None else optax.lbfgs()
     atol = 100 * float(jnp.finfo(dtype).eps) if atol is None else float(atol)
     m = int(measured.size)

@@ -191,7 +191,7 @@ def test_sweep_returns_one_outcome_per_value_and_plots(tmp_path):
 
     matplotlib.use("Agg")
     sim = _lattice_sim(0, n=16)
-    res = jd.sweep(sim, "e_n", [0.2, 0.9], 4000, lambda s: s.state.kinetic_energy())
+    res = jd.sweep(sim, "e_n", [0.2, 0.6], 4000, lambda s: s.state.kinetic_energy())
     assert res.outcomes.shape == (2,)
     assert float(res.outcomes[0]) < float(res.outcomes[1])  # more damping, less energy left
     res.plot(label="KE [J]").figure.savefig(tmp_path / "sweep.png")
