@@ -117,10 +117,12 @@ def _carry(vec: V3, n_hat: V3, angle) -> V3:
     mean spin over the step (``angle``, to first order: it is ~dt w), then
     restores the original length, so the carry is a rotation.
     """
-    length_sq = V.norm_sq(vec)
     projected = V.project_tangent(vec, n_hat)
     turned = projected + V.cross(n_hat, projected) * angle
-    scale = V.safe_sqrt(V.safe_div(length_sq, V.norm_sq(turned)))
+    # |vec| / |turned| from norms, not sqrt(|vec|^2 / |turned|^2): the derivative of
+    # the squared ratio divides by |turned|^4, which overflows float32 for slips
+    # below ~1e-10 m (and gave NaN gradients through the history).
+    scale = V.safe_div(V.safe_norm(vec), V.safe_norm(turned))
     return turned * scale
 
 

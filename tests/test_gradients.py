@@ -126,3 +126,22 @@ def test_gradients_finite_at_contact_onset_and_at_rest(x64, friction):
 
     grad = np.asarray(jax.grad(f)(jnp.asarray(THETA)))
     assert np.all(np.isfinite(grad)), grad
+
+
+def test_float32_gradient_through_a_jittered_pile_is_finite():
+    """Tiny tangential slips (1e-12 m) must not overflow the history carry's derivative."""
+    mat = jd.Material(k_n=2e4, e_n=0.5, mu_s=0.4)
+    g = np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    pos = 0.01 + 0.0095 * g + np.random.default_rng(0).uniform(-1e-3, 1e-3, g.shape)
+    sim = jd.Simulation.create(
+        pos, 0.004, density=2500.0, material=mat, walls=jd.box((0, 0, 0), (0.05, 0.05, 1), mat),
+        gravity=(0, 0, -9.81), dt=5e-5, dtype=np.float32,
+    )  # fmt: skip
+
+    def f(x):
+        params = jd.set_param(jd.set_param(sim.params, "e_n", x[0]), "mu_s", x[1])
+        out = jd.advance(jd.Simulation(sim.state, params, sim.system), 40)
+        return jnp.sum(out.state.pos[:, 0] * jnp.arange(sim.state.n))
+
+    grad = np.asarray(jax.grad(f)(jnp.asarray([0.5, 0.4], jnp.float32)))
+    assert np.all(np.isfinite(grad)) and grad[0] != 0, grad

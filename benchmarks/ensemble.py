@@ -1,0 +1,111 @@
+"""Ensemble throughput: M box fills of 1000 spheres in one compiled call.
+
+Builds M realizations of the ``box-fill`` scenario (1000 spheres, seeds
+0..M-1), lets them fall for a while so that contacts are at work, then times
+``Ensemble.advance`` (one ``vmap``-ed scan, one rebuild decision for all)
+against M sequential ``jd.advance`` calls of the members, in the same
+process. Reports particle-steps per second for each M, and for the largest
+M ``throughput_ratio`` = ensemble throughput / sequential throughput, plus
+the same ensemble stepped with a plain ``vmap`` (per-member rebuild becomes a
+select that rebuilds every member every step) as ``plain_vmap_ratio``.
+
+    python benchmarks/ensemble.py [--quick] [--sizes 1,4,16,64] [--steps 400]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+from _common import apply_dtype, base_argparser, device_kind, emit, peak_rss_mb, time_fn
+
+
+def members(m: int, n: int, dtype, settle: int):
+    import jaxdem as jd
+    from jaxdem._scenarios.box_fill import BoxFill
+
+    scenario = BoxFill()
+    sims = []
+    for seed in range(m):
+        settings = scenario.settings(n=n, seed=seed)
+        settings["dtype"] = dtype
+        sims.append(scenario.build(settings).run(settle, progress=False))
+    ens = jd.Ensemble.stack(sims)
+    return ens, [ens.member(i) for i in range(m)]
+
+
+def main():
+    parser = base_argparser("ensemble", __doc__)
+    parser.add_argument("--sizes", default=None, help="ensemble sizes (1,4,16,64; quick 1,4)")
+    parser.add_argument("--n", type=int, default=1000, help="spheres per member (1000)")
+    parser.add_argument("--steps", type=int, default=None, help="timed steps (400; quick 100)")
+    parser.add_argument("--settle", type=int, default=3000, help="steps before timing (3000)")
+    args = parser.parse_args()
+    dtype = apply_dtype(args.dtype)
+    import jax
+
+    import jaxdem as jd
+
+    sizes = [int(s) for s in (args.sizes or ("1,4" if args.quick else "1,4,16,64")).split(",")]
+    steps = args.steps or (100 if args.quick else 400)
+    repeats = 2 if args.quick else min(args.repeats, 3)
+    rows = []
+    t_setup = time.perf_counter()
+    ens_all, sims_all = members(max(sizes), args.n, dtype, args.settle)
+    # Fit every member's lists once, so the timed runs never overflow.
+    ens_all = ens_all.run(steps, progress=False)
+    cfg = ens_all.system.neighbors
+    sims_all = [ens_all.member(i) for i in range(max(sizes))]
+    setup_s = time.perf_counter() - t_setup
+    single = jax.jit(lambda s: jd.advance(s, steps).state.pos)
+    seq_t = time_fn(lambda: single(sims_all[0]), repeats=repeats)["median_s"]
+    plain_ratio = None
+    for m in sizes:
+        ens = jd.Ensemble.stack(sims_all[:m])
+        t = time_fn(lambda ens=ens: ens.advance(steps).state.pos, repeats=repeats)
+        t0 = time.perf_counter()
+        for s in sims_all[:m]:
+            jax.block_until_ready(single(s))
+        seq = time.perf_counter() - t0
+        ps = m * args.n * steps
+        row = {
+            "m": m,
+            "compile_s": round(t["compile_s"], 2),
+            "ensemble_s": round(t["median_s"], 4),
+            "sequential_s": round(seq, 4),
+            "particle_steps_per_s": ps / t["median_s"],
+            "sequential_particle_steps_per_s": ps / seq,
+            "throughput_ratio": seq / t["median_s"],
+        }
+        rows.append(row)
+        print(row, flush=True)
+    m = sizes[-1]
+    ens = jd.Ensemble.stack(sims_all[:m])
+    plain = dataclasses.replace(
+        ens, system=dataclasses.replace(ens.system, ensemble_axis=None)
+    )  # jax.vmap without the ensemble-wide rebuild decision
+    from jaxdem._runner import _evolve
+
+    plain_fn = jax.jit(jax.vmap(lambda s, p: _evolve(s, p, plain.system, steps)[0].pos))
+    t_plain = time_fn(lambda: plain_fn(plain.state, plain.params), repeats=repeats)["median_s"]
+    plain_ratio = t_plain / rows[-1]["ensemble_s"]
+    emit({
+        "bench": "ensemble",
+        "device": device_kind(),
+        "dtype": str(dtype),
+        "n_spheres": args.n,
+        "steps": steps,
+        "sizes": sizes,
+        "setup_s": round(setup_s, 1),
+        "single_run_s": round(seq_t, 4),
+        "rows": rows,
+        "throughput_ratio": rows[-1]["throughput_ratio"],
+        "plain_vmap_over_ensemble_time": plain_ratio,
+        "capacity": cfg.capacity,
+        "pair_capacity": cfg.pair_capacity,
+        "peak_rss_mb": peak_rss_mb(),
+    })  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
