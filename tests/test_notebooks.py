@@ -8,9 +8,17 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
+# Notebooks of a few minutes each run in the slow CI job (the default suite stays < 10 min).
+SLOW = {"shapes.ipynb", "ensembles.ipynb", "calibration.ipynb"}
+PARAMS = [
+    pytest.param(p, marks=pytest.mark.slow, id=p.name)
+    if p.name in SLOW
+    else pytest.param(p, id=p.name)
+    for p in NOTEBOOKS
+]
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+@pytest.mark.parametrize("path", PARAMS)
 def test_notebook_runs(path, tmp_path):
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(

@@ -1,0 +1,71 @@
+"""Calibration of contact parameters against synthetic measurements (issue cases a, b).
+
+Each case simulates "measurements" at hidden true parameters, starts
+``jd.calibrate`` 30% off and reports, per case, the recovered values, their
+relative errors, the Gauss-Newton standard deviations, the iterations and
+the wall time (compilation included). ``max_rel_err`` is the largest
+relative error over all recovered parameters.
+
+- (a) ``rebound``: rebound heights of a dropped bead -> ``e_n``;
+- (b) ``runout``: position over time of a bead launched along a floor,
+  sliding then rolling to rest -> ``mu_s``, ``mu_r``.
+
+Case (c) of the issue (angle of repose of an aggregate pile -> ``mu_s``) is
+not implemented: see docs/gradients.md.
+
+    python benchmarks/calibration.py [--quick] [--cases rebound,runout]
+"""
+
+from __future__ import annotations
+
+import time
+
+from _common import apply_dtype, base_argparser, device_kind, emit, peak_rss_mb
+
+
+def main():
+    parser = base_argparser("calibration", __doc__)
+    parser.add_argument("--cases", default="rebound,runout", help="cases to run")
+    args = parser.parse_args()
+    dtype = apply_dtype(args.dtype)
+    import jaxdem as jd
+
+    builders = {
+        "rebound": lambda: jd.rebound_case(bounces=3 if args.quick else 4, dtype=dtype),
+        "runout": lambda: jd.runout_case(
+            duration=0.6 if args.quick else 0.8, samples=60 if args.quick else 80, dtype=dtype
+        ),
+    }
+    results = {}
+    for name in args.cases.split(","):
+        t0 = time.perf_counter()
+        case = builders[name]()
+        setup = time.perf_counter() - t0
+        fit = jd.calibrate(case.model, case.measured, case.start, bounds=case.bounds)
+        err = fit.relative_error(case.truth)
+        results[name] = {
+            "truth": case.truth,
+            "start": case.start,
+            "fitted": fit.params,
+            "std": fit.std,
+            "rel_err": err,
+            "iterations": fit.iterations,
+            "converged": fit.converged,
+            "final_loss": float(fit.loss_history[-1]),
+            "setup_s": round(setup, 2),
+            "wall_s": round(fit.wall_s, 2),
+        }
+        print(name, fit, flush=True)
+    emit({
+        "bench": "calibration",
+        "device": device_kind(),
+        "dtype": str(dtype),
+        "cases": results,
+        "max_rel_err": max(max(r["rel_err"].values()) for r in results.values()),
+        "goal_max_rel_err": 0.02,
+        "peak_rss_mb": peak_rss_mb(),
+    })  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
