@@ -14,6 +14,11 @@ initial velocities. For 1e3, 1e4 and 1e5 steps the script reports
   that stores every step. ``memory_growth_exponent`` is the fitted slope of
   log(checkpointed memory) against log(steps) (0.5 means sqrt growth).
 
+The settling pile is chaotic: the gradient's size grows exponentially with
+the horizon (``grad_abs_max``, about 1e5 per 2000 steps here) and overflows
+float32 somewhere past 6000 steps (``grad_finite``). The timing and memory
+figures do not depend on that; docs/gradients.md says what it means.
+
     python benchmarks/gradient.py [--quick] [--steps 1000,10000,100000] [--n 64]
 """
 
@@ -98,6 +103,9 @@ def main():
             "grad_checkpointed_temp_mb": round(ck_mb, 2),
             "grad_plain_temp_mb": None if plain_mb is None else round(plain_mb, 2),
             "grad_finite": finite,
+            "grad_abs_max": float(
+                max(np.nanmax(np.abs(np.asarray(v))) for v in jax.tree.leaves(g))
+            ),
         }
         rows.append(row)
         print(row, flush=True)
