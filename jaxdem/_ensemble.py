@@ -34,7 +34,7 @@ from ._runner import (
     _every,
     _evolve,
     _progress,
-    _segment,
+    _unit_segment,
 )
 from ._simulation import Simulation, grow, resize_state
 from ._state import State
@@ -189,9 +189,7 @@ class Ensemble(eqx.Module):
         Pure and differentiable; ``checkpoint`` as in :func:`jaxdem.advance`.
         """
         _check_multiple(n_steps, self.system)
-        k = _every(self.system)
-        seg = _segment(n_steps // k, checkpoint if isinstance(checkpoint, bool) else
-                       -(-int(checkpoint) // k))  # fmt: skip
+        seg = _unit_segment(n_steps, _every(self.system), checkpoint)
         state = _ensemble_evolve(self.state, self.params, self.system, n_steps, seg)
         return dataclasses.replace(self, state=state)
 

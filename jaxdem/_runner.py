@@ -91,6 +91,12 @@ def _segment(n_records: int, checkpoint) -> int:
     return int(checkpoint)
 
 
+def _unit_segment(n_steps: int, k: int, checkpoint) -> int:
+    """Units of ``k`` steps per segment for ``advance``'s ``checkpoint`` (bool or steps)."""
+    per_segment = checkpoint if isinstance(checkpoint, bool) else -(-int(checkpoint) // k)
+    return _segment(n_steps // k, per_segment)
+
+
 @functools.partial(jax.jit, static_argnames=("n_steps", "every", "observe", "segment"))
 def _evolve_jit(state, params, system, n_steps, every=None, observe=None, segment=0):
     return _evolve(state, params, system, n_steps, every=every, observe=observe, segment=segment)
@@ -148,8 +154,7 @@ def advance(sim: Simulation, n_steps: int, *, checkpoint=False) -> Simulation:
     """
     _check_multiple(n_steps, sim.system)
     k = _every(sim.system)
-    per_segment = checkpoint if isinstance(checkpoint, bool) else -(-int(checkpoint) // k)
-    seg = _segment(n_steps // k, per_segment)
+    seg = _unit_segment(n_steps, k, checkpoint)
     every = k if seg else None
     state = _evolve_jit(sim.state, sim.params, sim.system, n_steps, every=every, segment=seg)[0]
     return dataclasses.replace(sim, state=state)
