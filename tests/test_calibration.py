@@ -43,6 +43,7 @@ def test_bad_input_is_refused_before_any_simulation():
         jd.Interval(1.0, 0.0)
 
 
+@pytest.mark.slow  # about a minute each on a cold compilation cache: the slow CI job
 def test_case_a_rebound_heights_recover_restitution():
     case = jd.rebound_case(e_n=0.7, bounces=3)
     fit = jd.calibrate(case.model, case.measured, case.start, bounds=case.bounds)
@@ -51,6 +52,7 @@ def test_case_a_rebound_heights_recover_restitution():
     assert fit.std["e_n"] < 0.02 and np.isfinite(fit.std["e_n"])
 
 
+@pytest.mark.slow
 def test_case_b_runout_recovers_static_and_rolling_friction():
     case = jd.runout_case(mu_s=0.3, mu_r=0.2, duration=0.6, samples=60)
     fit = jd.calibrate(case.model, case.measured, case.start, bounds=case.bounds)

@@ -170,6 +170,7 @@ SHARDED = textwrap.dedent(
 )
 
 
+@pytest.mark.slow  # a fresh process compiles everything again
 def test_sharded_ensemble_on_four_host_devices_equals_unsharded(tmp_path):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
                JAX_PLATFORMS="cpu")  # fmt: skip
