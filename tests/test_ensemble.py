@@ -29,6 +29,7 @@ def _lattice_sim(seed, dtype=None, gravity=(0.0, 0.0, -9.81), n=48):
     )
 
 
+@pytest.mark.slow  # about a minute on a cold compilation cache
 def test_members_follow_their_single_runs(x64):
     sims = [_lattice_sim(s, np.float64) for s in range(3)]
     ens = jd.Ensemble.stack(sims).run(1500, progress=False)
@@ -73,6 +74,7 @@ def test_rebuild_is_one_cond_for_the_ensemble_not_a_select():
     assert "cond" not in _primitives(plain.jaxpr, [])
 
 
+@pytest.mark.slow  # about a minute on a cold compilation cache
 def test_overflow_in_one_member_grows_all_and_redoes_the_chunk(x64):
     # Member 0 floats (no gravity); member 1 falls into a pile and overflows the pair list.
     floating = _lattice_sim(0, np.float64, gravity=(0.0, 0.0, 0.0))
@@ -123,6 +125,7 @@ def test_stack_rejects_members_of_different_structure():
         jd.Ensemble.stack([a] * 3).shard(jax.devices() * 2)
 
 
+@pytest.mark.slow  # about a minute on a cold compilation cache
 def test_grad_of_ensemble_equals_per_member_grads(x64):
     """grad(vmap(f)) == vmap(grad(f)), through the ensemble's one-cond rebuild."""
     sim = _lattice_sim(0, np.float64, n=16)

@@ -80,6 +80,7 @@ def test_gradients_match_central_differences(x64, sim):
         assert abs(grad[i] - fd) <= 1e-4 * abs(fd), f"d/d{label}: grad {grad[i]} vs FD {fd}"
 
 
+@pytest.mark.slow  # minutes on a cold compilation cache
 def test_checkpointed_gradients_equal_plain_and_jit_equals_no_jit(x64, sim):
     x0 = jnp.asarray(X0)
     plain = np.asarray(jax.grad(lambda x: _outcome(sim, x, 600))(x0))
@@ -128,6 +129,7 @@ def test_gradients_finite_at_contact_onset_and_at_rest(x64, friction):
     assert np.all(np.isfinite(grad)), grad
 
 
+@pytest.mark.slow  # minutes on a cold compilation cache
 def test_float32_gradient_through_a_jittered_pile_is_finite():
     """Tiny tangential slips (1e-12 m) must not overflow the history carry's derivative."""
     mat = jd.Material(k_n=2e4, e_n=0.5, mu_s=0.4)
