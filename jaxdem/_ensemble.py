@@ -34,6 +34,7 @@ from ._runner import (
     _every,
     _evolve,
     _progress,
+    _reset_overlap,
     _unit_segment,
 )
 from ._simulation import Simulation, grow, resize_state
@@ -221,7 +222,7 @@ class Ensemble(eqx.Module):
         try:
             while done < n_steps:
                 n = min(chunk, n_steps - done)
-                start = ens._reset_overlap()
+                start = _reset_overlap(ens)
                 while True:
                     new = start.advance(n)
                     nbrs = jax.tree.map(lambda x: jnp.max(x, axis=0), new.state.nbrs)
@@ -264,13 +265,6 @@ class Ensemble(eqx.Module):
             )
             return True
         return warned
-
-    def _reset_overlap(self) -> Ensemble:
-        st = self.state
-        diag = dataclasses.replace(
-            st.diagnostics, max_overlap=jnp.zeros_like(st.diagnostics.max_overlap)
-        )
-        return dataclasses.replace(self, state=dataclasses.replace(st, diagnostics=diag))
 
     def _with_config(self, cfg) -> Ensemble:
         state = jax.vmap(lambda s: resize_state(s, cfg))(self.state)
