@@ -1,4 +1,4 @@
-"""Calibration of contact parameters against synthetic measurements (issue cases a, b).
+"""Calibration of contact parameters against synthetic measurements (issue cases a, b, c).
 
 Each case simulates "measurements" at hidden true parameters, starts
 ``jd.calibrate`` 30% off and reports, per case, the recovered values, their
@@ -8,12 +8,15 @@ relative error over all recovered parameters.
 
 - (a) ``rebound``: rebound heights of a dropped bead -> ``e_n``;
 - (b) ``runout``: position over time of a bead launched along a floor,
-  sliding then rolling to rest -> ``mu_s``, ``mu_r``.
+  sliding then rolling to rest -> ``mu_s``, ``mu_r``;
+- (c) ``repose``: mean height and spread of the heaps of collapsed columns
+  of tetrahedral aggregates, averaged over ``--members`` random columns (and
+  as many independent "experiment" columns) -> ``mu_s``. Its precision is
+  statistical; the case reports ``members_for_goal``, the ensemble size at
+  which two standard deviations would fit inside the 2% goal
+  (``members * (2 std / (0.02 mu_s))^2``).
 
-Case (c) of the issue (angle of repose of an aggregate pile -> ``mu_s``) is
-not implemented: see docs/gradients.md.
-
-    python benchmarks/calibration.py [--quick] [--cases rebound,runout]
+    python benchmarks/calibration.py [--quick] [--cases rebound,runout,repose] [--members 32]
 """
 
 from __future__ import annotations
@@ -25,23 +28,31 @@ from _common import apply_dtype, base_argparser, device_kind, emit, peak_rss_mb
 
 def main():
     parser = base_argparser("calibration", __doc__)
-    parser.add_argument("--cases", default="rebound,runout", help="cases to run")
+    parser.add_argument("--cases", default="rebound,runout,repose", help="cases to run")
+    parser.add_argument(
+        "--members",
+        type=int,
+        default=None,
+        help="repose: columns per ensemble (default 32; 8 quick)",
+    )
     args = parser.parse_args()
     dtype = apply_dtype(args.dtype)
     import jaxdem as jd
 
+    members = args.members or (8 if args.quick else 32)
     builders = {
         "rebound": lambda: jd.rebound_case(bounces=3 if args.quick else 4, dtype=dtype),
         "runout": lambda: jd.runout_case(
             duration=0.6 if args.quick else 0.8, samples=60 if args.quick else 80, dtype=dtype
         ),
+        "repose": lambda: jd.repose_case(members=members, dtype=dtype),
     }
     results = {}
     for name in args.cases.split(","):
         t0 = time.perf_counter()
         case = builders[name]()
         setup = time.perf_counter() - t0
-        fit = jd.calibrate(case.model, case.measured, case.start, bounds=case.bounds)
+        fit = case.calibrate()
         err = fit.relative_error(case.truth)
         results[name] = {
             "truth": case.truth,
@@ -55,6 +66,12 @@ def main():
             "setup_s": round(setup, 2),
             "wall_s": round(fit.wall_s, 2),
         }
+        if name == "repose":
+            results[name]["members"] = members
+            results[name]["describe"] = case.describe
+            results[name]["members_for_goal"] = int(
+                members * (2 * fit.std["mu_s"] / (0.02 * case.truth["mu_s"])) ** 2
+            )
         print(name, fit, flush=True)
     emit({
         "bench": "calibration",

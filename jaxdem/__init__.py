@@ -50,9 +50,11 @@ _EXPORTS = {
     "Interval": "_calibrate",
     "Positive": "_calibrate",
     "Unbounded": "_calibrate",
+    "finite_difference_model": "_calibrate",
     "Case": "_cases",
     "rebound_case": "_cases",
     "runout_case": "_cases",
+    "repose_case": "_cases",
     # gravity
     "Gravity": "_gravity",
     "PointMasses": "_gravity",

@@ -11,6 +11,12 @@ L-BFGS with a zoom line search); the gradient is ``jax.grad`` through the
 whole simulation. At the optimum the Gauss-Newton approximation of the
 Hessian, ``H = J^T J`` with ``J = d residuals / d p``, gives the covariance
 ``s^2 H^-1`` (``s^2 = 2 L / (m - n)`` when ``sigma`` is not given, else 1).
+
+Where the pathwise derivative of an outcome means nothing (a settled heap:
+its final shape is a staircase in ``mu_s``, flat where every contact sticks
+and jumping where one slips, and chaotic across realizations),
+:func:`finite_difference_model` gives a model of ensemble means whose
+derivative is a central difference over a finite step instead.
 """
 
 from __future__ import annotations
@@ -26,7 +32,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-__all__ = ["calibrate", "Calibration", "Interval", "Positive", "Unbounded"]
+__all__ = [
+    "calibrate",
+    "Calibration",
+    "Interval",
+    "Positive",
+    "Unbounded",
+    "finite_difference_model",
+]
 
 FORWARD_MAX = 8  # mode="auto" takes forward-mode gradients up to this many parameters
 
@@ -203,7 +216,8 @@ def calibrate(
             pass with one tangent per parameter, memory independent of the
             trajectory length), ``"reverse"`` (``jax.grad``; use
             ``checkpoint=`` in the model for long runs) or ``"auto"``
-            (forward for up to 8 parameters).
+            (forward for up to 8 parameters, unless the model has a
+            reverse-only piece such as the rotation solver of aggregates).
     """
     t0 = time.perf_counter()
     names = tuple(initial)
@@ -244,11 +258,16 @@ def calibrate(
 
     if mode not in ("auto", "forward", "reverse"):
         raise ValueError(f"calibrate: mode must be 'auto', 'forward' or 'reverse', got {mode!r}.")
-    forward = mode == "forward" or (mode == "auto" and len(names) <= FORWARD_MAX)
 
     def plain_loss(u):
         r = residuals_u(u)
         return 0.5 * jnp.sum(r**2)
+
+    pairs = zip(names, transforms, strict=True)
+    u = jnp.asarray([tr.inverse(float(initial[k])) for k, tr in pairs], dtype)
+    forward = mode == "forward" or (
+        mode == "auto" and len(names) <= FORWARD_MAX and _supports_forward(residuals_u, u)
+    )
 
     if forward:
         # dL/du = J^T r with the Jacobian J from one batched forward-mode pass
@@ -264,8 +283,6 @@ def calibrate(
     else:
         loss = plain_loss
 
-    pairs = zip(names, transforms, strict=True)
-    u = jnp.asarray([tr.inverse(float(initial[k])) for k, tr in pairs], dtype)
     opt = optimizer if optimizer is not None else optax.lbfgs()
     atol = 100 * float(jnp.finfo(dtype).eps) if atol is None else float(atol)
     m = int(measured.size)
@@ -313,7 +330,7 @@ def calibrate(
     r = residuals_of(p_opt)
     losses.append(float(0.5 * jnp.sum(r**2)))
     cov = _gauss_newton_covariance(
-        residuals_of, p_opt, names, losses[-1], r.size, sigma_given=sigma_given
+        residuals_of, p_opt, names, losses[-1], r.size, sigma_given=sigma_given, forward=forward
     )
     std = {k: float(np.sqrt(max(cov[i, i], 0.0))) for i, k in enumerate(names)}
     return Calibration(
@@ -338,16 +355,82 @@ def _value_and_jacfwd(f, x):
     return y, jac
 
 
-def _gauss_newton_covariance(residuals_of, p_opt, names, loss, m, *, sigma_given):
+def _supports_forward(f, x) -> bool:
+    """Whether ``f`` can be differentiated in forward mode (traced, not run).
+
+    Reverse-only pieces (a ``jax.custom_vjp``, e.g. diffrax's adjoint in the
+    rotation of rigid aggregates) refuse ``jax.jvp``.
+    """
+    try:
+        jax.eval_shape(lambda x: _value_and_jacfwd(f, x), x)
+    except TypeError as err:
+        if "forward-mode" in str(err) or "custom_vjp" in str(err):
+            return False
+        raise
+    return True
+
+
+def _gauss_newton_covariance(residuals_of, p_opt, names, loss, m, *, sigma_given, forward=True):
     """``s^2 (J^T J)^-1`` with ``J = d r / d p`` at the optimum (pseudo-inverse if singular)."""
     vec = jnp.stack([p_opt[k] for k in names])
 
     def r_of(v):
         return residuals_of({k: v[i] for i, k in enumerate(names)}).ravel()
 
-    jac = jax.jit(lambda v: _value_and_jacfwd(r_of, v)[1])(vec)
+    jacobian = (lambda v: _value_and_jacfwd(r_of, v)[1]) if forward else jax.jacrev(r_of)
+    jac = jax.jit(jacobian)(vec)
     jac = np.asarray(jac, np.float64)
     h = jac.T @ jac
     dof = m - len(names)
     s2 = 2.0 * loss / dof if (not sigma_given and dof > 0) else 1.0
     return s2 * np.linalg.pinv(h)
+
+
+def finite_difference_model(batched_model: Callable[[dict], jax.Array], rel_step: float = 0.1):
+    """A model whose derivative is a central difference of ``batched_model``.
+
+    For outcomes whose pathwise derivative is useless: means over an ensemble
+    of chaotic or stick-slip realizations (see :func:`jaxdem.repose_case`).
+    Each realization's outcome is a staircase in the parameters, so its
+    ``jax.grad`` is zero or huge; the ensemble mean is smooth only on scales
+    larger than its steps, and a difference over a finite step sees that.
+
+    Args:
+        batched_model: ``batched_model(params) -> (K, ...)`` for ``params``
+            a dict of ``(K,)`` arrays: K parameter sets evaluated in one call
+            (e.g. one :class:`jaxdem.Ensemble` of K x members).
+        rel_step: the step of parameter ``p_i`` is ``rel_step * |p_i|``
+            (``rel_step`` where ``p_i = 0``).
+
+    Returns:
+        ``model(params) -> (...)`` for a dict of scalars. Its JVP evaluates
+        ``batched_model`` once at ``2 n + 1`` parameter sets (``p`` and
+        ``p +- h_i e_i`` for the n parameters) and returns
+        ``sum_i t_i (f(p + h_i e_i) - f(p - h_i e_i)) / (2 h_i)``; reverse
+        mode transposes that linear map. Works with :func:`jaxdem.calibrate`
+        in either mode.
+    """
+    if not rel_step > 0:
+        raise ValueError(f"finite_difference_model: rel_step must be > 0, got {rel_step!r}.")
+
+    def one(p: dict):
+        batch = {k: jnp.reshape(v, (1,)) for k, v in p.items()}
+        return batched_model(batch)[0]
+
+    model = jax.custom_jvp(one)
+
+    @model.defjvp
+    def _jvp(primals, tangents):
+        (p,), (t,) = primals, tangents
+        names = list(p)
+        n = len(names)
+        vec = jnp.stack([jnp.asarray(p[k]) for k in names])
+        h = rel_step * jnp.where(vec == 0, 1.0, jnp.abs(vec))
+        shifts = jnp.concatenate([jnp.zeros((1, n), vec.dtype), jnp.diag(h), -jnp.diag(h)])
+        points = vec[None, :] + shifts  # (2n + 1, n): p, p + h_i e_i, p - h_i e_i
+        out = batched_model({k: points[:, i] for i, k in enumerate(names)})
+        slopes = (out[1 : n + 1] - out[n + 1 :]) / h.reshape((n,) + (1,) * (out.ndim - 1))
+        tan = jnp.stack([jnp.asarray(t[k], vec.dtype) for k in names])
+        return out[0], jnp.tensordot(tan, slopes, axes=1) / 2
+
+    return model

@@ -9,8 +9,9 @@ case.start, bounds=case.bounds)`` should recover ``truth``.
   rebound heights give ``e_n``.
 - :func:`runout_case` (b): a sphere launched along a floor slides, then
   rolls to rest; its position over time gives ``mu_s`` and ``mu_r``.
-- :func:`repose_case` (c): aggregates poured in a narrow slot settle into
-  a heap; its height profile gives ``mu_s``.
+- :func:`repose_case` (c): columns of aggregates collapse into heaps; the
+  mean height and spread of the settled heaps, averaged over an ensemble of
+  random columns, give ``mu_s``.
 """
 
 from __future__ import annotations
@@ -22,13 +23,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._ensemble import set_param
+from . import _shapes
+from ._calibrate import finite_difference_model
+from ._ensemble import _CAPACITIES, Ensemble, set_param
 from ._material import Material
 from ._runner import trajectory
 from ._simulation import Simulation
 from ._walls import plane
 
-__all__ = ["Case", "rebound_case", "runout_case"]
+__all__ = ["Case", "rebound_case", "runout_case", "repose_case"]
 
 G = 9.81
 
@@ -46,6 +49,9 @@ class Case:
         measured: the synthetic measurements, ``model(truth)``.
         sim: the simulation template the model varies.
         describe: what ``measured`` holds.
+        sigma: the measurements' standard errors where they are statistical,
+            else ``None``.
+        options: further keyword arguments for :func:`jaxdem.calibrate`.
     """
 
     name: str
@@ -56,6 +62,15 @@ class Case:
     measured: np.ndarray
     sim: Simulation
     describe: str
+    sigma: np.ndarray | None = None
+    options: dict = dataclasses.field(default_factory=dict)
+
+    def calibrate(self, **kwargs):
+        """``jaxdem.calibrate`` of this case from ``start`` (``kwargs`` override the options)."""
+        from ._calibrate import calibrate
+
+        kw = {"bounds": self.bounds, "sigma": self.sigma, **self.options, **kwargs}
+        return calibrate(self.model, self.measured, self.start, **kw)
 
 
 def _with(sim: Simulation, values: dict) -> Simulation:
@@ -181,4 +196,134 @@ def runout_case(
         measured=measured,
         sim=sim,
         describe=f"position x [m] at {samples} times over {duration} s after a {speed} m/s launch",
+    )
+
+
+def _column(shape: _shapes.Shape, grid: tuple, seed: int) -> np.ndarray:
+    """Member centres of a ``grid = (nx, ny, nz)`` column of randomly turned ``shape``s.
+
+    Grains sit on a lattice with a gap of 0.1 member radius at least, jittered
+    by up to 0.1 radius; the lowest member touches the floor ``z = 0``.
+    """
+    rng = np.random.default_rng(seed)
+    r = float(shape.radii.max())
+    reach = float(np.max(np.linalg.norm(shape.offsets, axis=1))) + r
+    spacing = 2 * reach + 0.2 * r
+    nx, ny, nz = grid
+    idx = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij"), -1)
+    centres = idx.reshape(-1, 3) * spacing + rng.uniform(-0.1 * r, 0.1 * r, (nx * ny * nz, 3))
+    pos = shape.place(centres, _shapes.random_quaternions(len(centres), seed=seed)).reshape(-1, 3)
+    pos[:, :2] -= pos[:, :2].mean(axis=0)
+    pos[:, 2] -= pos[:, 2].min() - r
+    return pos
+
+
+def _heap(state) -> jax.Array:
+    """(mean height, RMS horizontal distance from the heap's axis) of the grains' centres."""
+    com = state.bodies.com
+    xy = com[:, :2] - jnp.mean(com[:, :2], axis=0)
+    return jnp.stack([jnp.mean(com[:, 2]), jnp.sqrt(jnp.mean(jnp.sum(xy**2, axis=1)))])
+
+
+def repose_case(
+    mu_s: float = 0.3,
+    *,
+    members: int = 32,
+    experiments: int | None = None,
+    grid: tuple = (2, 2, 4),
+    shape: str = "tetrahedron",
+    steps: int = 5000,
+    rel_step: float = 0.1,
+    offset: float = 0.3,
+    progress: bool = False,
+    dtype=None,
+) -> Case:
+    """(c) Heaps of collapsed aggregate columns -> ``mu_s``.
+
+    A column of ``grid`` randomly turned ``shape`` aggregates (5 mm member
+    spheres, 2500 kg/m^3, ``k_n`` = 5e4 N/m so that overlaps stay below 3%,
+    ``e_n`` = 0.1) collapses onto a floor and settles for ``steps`` steps of
+    0.1 ms (by 0.5 s no grain moves faster than 3 cm/s). The friction
+    coefficient (grains and floor) sets how far the column spreads. The
+    measurement is the mean over ``experiments`` random columns (default
+    ``members``) of the settled heap's mean grain height and RMS radius;
+    ``sigma`` is its standard error, combined with the model's own.
+
+    The model is the same mean over ``members`` other random columns (an
+    :class:`Ensemble`), so model and "experiment" differ by sampling noise,
+    as a real measurement would. A single heap is useless for gradients:
+    its shape is a staircase in ``mu_s`` (flat while the contacts stick, a
+    jump where one slips; see docs/gradients.md), so the model's derivative
+    is a central difference over ``rel_step`` (see
+    :func:`jaxdem.finite_difference_model`). The precision is statistical:
+    about ``0.074 sqrt(1 / members + 1 / experiments)`` in ``mu_s`` for the
+    default column (measured: std 0.037 with 8 and 8), so two standard
+    deviations inside 2% of ``mu_s = 0.3`` take about 1000 columns each.
+    """
+    radius, dt = 0.005, 1e-4
+    grain = _shapes.get_shape(shape, radius=radius)
+    experiments = members if experiments is None else int(experiments)
+    if members < 2 or experiments < 2:
+        raise ValueError("repose_case: members and experiments must each be >= 2 (a spread).")
+    n_grains = int(np.prod(grid))
+    body_ids = np.repeat(np.arange(n_grains), grain.n_spheres)
+    mat = Material(k_n=5e4, e_n=0.1, mu_s=mu_s)
+
+    def column_sim(seed):
+        return Simulation.create(
+            _column(grain, grid, seed), radius, density=2500.0, material=mat,
+            walls=plane((0, 0, 0), (0, 0, 1), mat), gravity=(0, 0, -G), dt=dt, body_ids=body_ids,
+            rotation="rk4", neighbor_backend="brute", dtype=dtype,
+        )  # fmt: skip
+
+    def settled(ens, value):
+        ens = dataclasses.replace(ens, params=set_param(ens.params, "mu_s", value))
+        return ens.run(steps, chunk=steps, progress=progress)
+
+    # The experiment: `experiments` columns at the true mu_s (seeds apart from the model's).
+    lab = settled(Ensemble.stack([column_sim(10_000 + j) for j in range(experiments)]), mu_s)
+    heaps = np.asarray(jax.vmap(_heap)(lab.state), np.float64)
+    measured = heaps.mean(axis=0)
+    spread = heaps.std(axis=0, ddof=1)
+    sigma = spread * np.sqrt(1.0 / experiments + 1.0 / members)
+
+    # The model's columns, with lists large enough for the friction range of a fit.
+    template = Ensemble.stack([column_sim(j) for j in range(members)])
+    grown = [lab.system.neighbors]
+    for value in (mu_s * (1 - offset) ** 2, mu_s * (1 + offset) ** 2):
+        grown.append(settled(template, value).system.neighbors)
+    cfg = dataclasses.replace(
+        grown[0],
+        **{f: int(1.25 * max(getattr(g, f) for g in grown)) + 1 for f in _CAPACITIES},
+    )  # fmt: skip
+    template = Ensemble.stack([column_sim(j).with_neighbor_config(cfg) for j in range(members)])
+
+    def batched(p):
+        k = p["mu_s"].shape[0]
+        state, params = jax.tree.map(
+            lambda x: jnp.concatenate([x] * k), (template.state, template.params)
+        )
+        params = set_param(params, "mu_s", jnp.repeat(p["mu_s"], members), batched=True)
+        ens = Ensemble(state=state, params=params, system=template.system).advance(steps)
+        out = jax.vmap(_heap)(ens.state).reshape(k, members, 2).mean(axis=1)
+        # A list that overflowed dropped contacts: poison the result rather than fit it.
+        lost = jnp.any(ens.state.nbrs.overflow.reshape(k, members), axis=1)
+        return jnp.where(lost[:, None], jnp.nan, out)
+
+    truth = {"mu_s": mu_s}
+    return Case(
+        name="repose",
+        model=finite_difference_model(batched, rel_step),
+        truth=truth,
+        start={"mu_s": mu_s * (1 + offset)},
+        bounds={"mu_s": (0.0, None)},
+        measured=measured,
+        sim=template.member(0),
+        describe=(
+            f"mean grain height and RMS radius [m] of the heaps of {experiments} collapsed "
+            f"{grid} columns of {shape}s, after {steps * dt:.2g} s"
+        ),
+        sigma=sigma,
+        # Stop once the fit is well inside the noise: RMS residual below 0.1 sigma.
+        options={"atol": 0.1},
     )

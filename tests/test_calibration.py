@@ -1,5 +1,6 @@
 """calibrate(): bounds transforms, Gauss-Newton uncertainty, and the demonstration cases."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -41,6 +42,73 @@ def test_bad_input_is_refused_before_any_simulation():
         jd.calibrate(lambda p: p["e_n"], [0.5], {"e_n": 0.5}, bounds={"mu_s": (0.0, None)})
     with pytest.raises(ValueError, match="hi > lo"):
         jd.Interval(1.0, 0.0)
+
+
+def _staircase_ensemble(p):
+    """Means over 400 "realizations", each a staircase in ``a`` (random step
+    positions): the pathwise derivative is zero almost everywhere, the mean
+    ~ 3 a + b^2 is smooth on scales above the steps."""
+    shifts = jnp.asarray(np.random.default_rng(1).uniform(0.0, 1.0, 400))
+    steps = jnp.floor(20.0 * p["a"][:, None] + shifts) / 20.0  # (K, 400)
+    mean = jnp.mean(steps, axis=1)
+    return jnp.stack([3.0 * mean + p["b"] ** 2, mean - p["b"]], axis=1)
+
+
+def test_finite_difference_model_derivatives_are_central_differences(x64):
+    model = jd.finite_difference_model(_staircase_ensemble, rel_step=0.1)
+    p = {"a": jnp.asarray(0.5), "b": jnp.asarray(2.0)}
+    h = {"a": 0.05, "b": 0.2}
+    fd = {}
+    for k in p:
+        up, down = dict(p), dict(p)
+        up[k], down[k] = p[k] + h[k], p[k] - h[k]
+        fd[k] = (model(up) - model(down)) / (2 * h[k])
+    np.testing.assert_allclose(fd["b"], [4.0, -1.0], rtol=1e-12)  # b^2: exact
+    for k in p:
+        tangent = {j: jnp.asarray(float(j == k)) for j in p}
+        np.testing.assert_allclose(jax.jvp(model, (p,), (tangent,))[1], fd[k], rtol=1e-12)
+        grad = jax.grad(lambda q, k=k: model(q)[0])(p)[k]  # reverse mode transposes it
+        np.testing.assert_allclose(grad, fd[k][0], rtol=1e-12)
+    pathwise = jax.grad(lambda q: _staircase_ensemble({"a": q[None], "b": p["b"][None]})[0, 0])
+    assert float(pathwise(p["a"])) == 0.0  # why the wrapper exists
+    with pytest.raises(ValueError, match="rel_step"):
+        jd.finite_difference_model(_staircase_ensemble, rel_step=0.0)
+
+
+def test_calibrate_fits_a_staircase_mean_through_finite_differences(x64):
+    model = jd.finite_difference_model(_staircase_ensemble, rel_step=0.1)
+    truth = {"a": 0.4, "b": 1.5}
+    measured = model({k: jnp.asarray(v) for k, v in truth.items()})
+    fit = jd.calibrate(model, measured, {"a": 0.52, "b": 1.05}, bounds={"a": (0.0, None)})
+    assert max(fit.relative_error(truth).values()) < 0.02, fit
+
+
+def test_reverse_only_models_fall_back_to_reverse_mode(x64):
+    """mode='auto' picks forward mode for a few parameters unless the model
+    refuses jvp (a custom_vjp, like diffrax's adjoint in aggregate rotation)."""
+
+    @jax.custom_vjp
+    def square(x):
+        return x**2
+
+    square.defvjp(lambda x: (x**2, x), lambda x, g: (2 * x * g,))
+    t = jnp.linspace(0.0, 1.0, 10)
+    fit = jd.calibrate(lambda p: square(p["k"]) * t, 4.0 * t, {"k": 1.5}, sigma=0.1)
+    np.testing.assert_allclose(fit.params["k"], 2.0, rtol=1e-6)
+    np.testing.assert_allclose(fit.std["k"], 0.1 / np.sqrt(np.sum((2 * 2.0 * t) ** 2)), rtol=1e-5)
+    with pytest.raises(TypeError, match="forward-mode"):
+        jd.calibrate(lambda p: square(p["k"]) * t, 4.0 * t, {"k": 1.5}, mode="forward")
+
+
+@pytest.mark.slow
+def test_case_c_repose_model_runs_and_differences(x64):
+    """A tiny repose case (2 columns of 2 tetrahedra each side): measurements
+    and sigma of the right shape, a finite model and derivative."""
+    case = jd.repose_case(members=2, grid=(1, 1, 2), steps=300)
+    assert case.measured.shape == (2,) and np.all(case.sigma > 0)
+    value, slope = jax.jvp(case.model, (case.start,), ({"mu_s": jnp.asarray(1.0)},))
+    assert value.shape == (2,) and np.all(np.isfinite(value)) and np.all(np.isfinite(slope))
+    np.testing.assert_allclose(value, case.model(case.start), rtol=1e-9)
 
 
 @pytest.mark.slow  # about a minute each on a cold compilation cache: the slow CI job
