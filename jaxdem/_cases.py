@@ -199,6 +199,12 @@ def runout_case(
     )
 
 
+def _noisy_lbfgs():
+    import optax
+
+    return optax.lbfgs(linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=4))
+
+
 def _column(shape: _shapes.Shape, grid: tuple, seed: int) -> np.ndarray:
     """Member centres of a ``grid = (nx, ny, nz)`` column of randomly turned ``shape``s.
 
@@ -256,9 +262,9 @@ def repose_case(
     jump where one slips; see docs/gradients.md), so the model's derivative
     is a central difference over ``rel_step`` (see
     :func:`jaxdem.finite_difference_model`). The precision is statistical:
-    about ``0.074 sqrt(1 / members + 1 / experiments)`` in ``mu_s`` for the
-    default column (measured: std 0.037 with 8 and 8), so two standard
-    deviations inside 2% of ``mu_s = 0.3`` take about 1000 columns each.
+    about ``0.078 sqrt(1 / members + 1 / experiments)`` in ``mu_s`` for the
+    default column (measured: std 0.0195 with 32 and 32), so two standard
+    deviations inside 2% of ``mu_s = 0.3`` take about 1400 columns each.
     """
     radius, dt = 0.005, 1e-4
     grain = _shapes.get_shape(shape, radius=radius)
@@ -324,6 +330,7 @@ def repose_case(
             f"{grid} columns of {shape}s, after {steps * dt:.2g} s"
         ),
         sigma=sigma,
-        # Stop once the fit is well inside the noise: RMS residual below 0.1 sigma.
-        options={"atol": 0.1},
+        # Stop once the fit is well inside the noise (RMS residual below 0.1 sigma),
+        # and do not let the line search chase the noise (4 trials per step).
+        options={"atol": 0.1, "optimizer": _noisy_lbfgs()},
     )
