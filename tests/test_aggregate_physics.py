@@ -447,6 +447,7 @@ def _dL_dt(state, params, system):
     return f, orbital + t_engine.sum(0), orbital + t_centre.sum(0)
 
 
+@pytest.mark.slow  # over a minute on a cold compilation cache
 def test_contact_point_torques_conserve_angular_momentum(x64):
     """Two spinning, offset dumbbells collide with friction and rolling/twisting
     resistance. Total L (orbital + body spins, from state.bodies) is conserved to 1e-10

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jaxdem as jd
 from jaxdem import _shapes as shapes
@@ -26,6 +27,7 @@ def _spheres_in_a_box(body_ids, dtype):
     )  # fmt: skip
 
 
+@pytest.mark.slow  # 3000 float64 steps of two programs: over a minute on a cold cache
 def test_one_sphere_aggregates_move_like_free_spheres(x64):
     seen = []
 
