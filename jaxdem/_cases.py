@@ -22,9 +22,10 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from . import _shapes
-from ._calibrate import finite_difference_model
+from ._calibrate import calibrate, finite_difference_model
 from ._ensemble import _CAPACITIES, Ensemble, set_param
 from ._material import Material
 from ._runner import trajectory
@@ -67,8 +68,6 @@ class Case:
 
     def calibrate(self, **kwargs):
         """``jaxdem.calibrate`` of this case from ``start`` (``kwargs`` override the options)."""
-        from ._calibrate import calibrate
-
         kw = {"bounds": self.bounds, "sigma": self.sigma, **self.options, **kwargs}
         return calibrate(self.model, self.measured, self.start, **kw)
 
@@ -200,8 +199,6 @@ def runout_case(
 
 
 def _noisy_lbfgs():
-    import optax
-
     return optax.lbfgs(linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=4))
 
 
@@ -213,8 +210,7 @@ def _column(shape: _shapes.Shape, grid: tuple, seed: int) -> np.ndarray:
     """
     rng = np.random.default_rng(seed)
     r = float(shape.radii.max())
-    reach = float(np.max(np.linalg.norm(shape.offsets, axis=1))) + r
-    spacing = 2 * reach + 0.2 * r
+    spacing = 2 * shape.extent + 0.2 * r
     nx, ny, nz = grid
     idx = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij"), -1)
     centres = idx.reshape(-1, 3) * spacing + rng.uniform(-0.1 * r, 0.1 * r, (nx * ny * nz, 3))

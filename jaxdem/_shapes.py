@@ -73,6 +73,11 @@ class Shape:
         """Number of member spheres M."""
         return int(self.radii.shape[0])
 
+    @property
+    def extent(self) -> float:
+        """Radius of the smallest COM-centred sphere that holds every member [m]."""
+        return float(np.max(np.linalg.norm(self.offsets, axis=1) + self.radii))
+
     def scaled(self, size: float) -> Shape:
         """Return the shape with offsets and radii multiplied by ``size`` (> 0)."""
         if not (np.isfinite(size) and size > 0):

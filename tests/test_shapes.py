@@ -199,3 +199,13 @@ def test_frozen():
         shape.name = "x"
     with pytest.raises(ValueError):
         shape.offsets[0, 0] = 1.0
+
+
+@pytest.mark.parametrize(
+    "name,extent",
+    [("sphere", 1.0), ("dumbbell", 2.0), ("tetrahedron", 1.0 + np.sqrt(1.5)),
+     ("rod", 4.0), ("cube", 1.0 + np.sqrt(3.0))],
+)  # fmt: skip
+def test_extent_is_the_enclosing_radius(name, extent):
+    """Touching unit members: the circumradius of the centres plus one radius."""
+    np.testing.assert_allclose(S.get_shape(name, radius=1.0).extent, extent, rtol=1e-12)

@@ -89,7 +89,7 @@ def random_packing(shapes, region, fraction: float, seed: int = 0):
     centres, radii, bodies = [], [], []
     gap = 1e-3 * r_max  # members start apart by at least this much
     for b, shape in enumerate(shapes):
-        extent = float(np.max(np.linalg.norm(shape.offsets, axis=1) + shape.radii))
+        extent = shape.extent
         region.check(extent, shape.name)
         fails = 0
         while True:
