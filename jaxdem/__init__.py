@@ -77,6 +77,10 @@ _EXPORTS = {
     "OverlapWarning": "_errors",
     "OverlapError": "_errors",
     "SimulationError": "_errors",
+    "PrecisionWarning": "_errors",
+    "InputError": "_errors",
+    "NonFiniteError": "_errors",
+    "OutputError": "_errors",
 }
 
 __all__ = sorted(_EXPORTS)
@@ -108,7 +112,16 @@ if TYPE_CHECKING:  # for type checkers and IDEs
         suggest_parameters,
     )
     from ._ensemble import Ensemble, Sweep, get_param, set_param, sweep
-    from ._errors import JaxdemWarning, OverlapError, OverlapWarning, SimulationError
+    from ._errors import (
+        InputError,
+        JaxdemWarning,
+        NonFiniteError,
+        OutputError,
+        OverlapError,
+        OverlapWarning,
+        PrecisionWarning,
+        SimulationError,
+    )
     from ._gravity import (
         G_SI,
         Gravity,

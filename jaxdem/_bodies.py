@@ -25,6 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from . import _floatpair as fp
+from ._errors import InputError
 from ._rigid import quat_rotate, quat_rotate_inverse
 
 __all__ = ["Bodies", "bodies_from_members", "member_motion", "body_sums"]
@@ -43,6 +45,8 @@ class Bodies(eqx.Module):
         force: ``(B, 3)`` net force at the last evaluation [N] (gravity included).
         torque: ``(B, 3)`` net torque about the COM at the last evaluation [N m].
         offsets: ``(N, 3)`` member centres relative to their COM, body frame [m].
+        com_lo: ``(B, 3)`` low part of the centres of mass (``com + com_lo``
+            is the centre, as ``State.pos_lo`` for particles; ``_floatpair``).
     """
 
     com: Array
@@ -54,6 +58,7 @@ class Bodies(eqx.Module):
     force: Array
     torque: Array
     offsets: Array
+    com_lo: Array = None
 
     @property
     def count(self) -> int:
@@ -97,7 +102,7 @@ def bodies_from_members(pos, vel, spin, mass, radius, body, dtype) -> Bodies:
     body = np.asarray(body)
     b = int(body.max()) + 1
     if set(np.unique(body)) != set(range(b)):
-        raise ValueError("body_ids must be the integers 0 .. B-1, each used at least once.")
+        raise InputError("body_ids must be the integers 0 .. B-1, each used at least once.")
     m_b = np.bincount(body, mass, b)
     com = np.stack([np.bincount(body, mass * pos[:, k], b) for k in range(3)], 1) / m_b[:, None]
     v_b = np.stack([np.bincount(body, mass * vel[:, k], b) for k in range(3)], 1) / m_b[:, None]
@@ -123,8 +128,10 @@ def bodies_from_members(pos, vel, spin, mass, radius, body, dtype) -> Bodies:
     offsets = np.einsum("nji,nj->ni", vecs[body], d)
     as_ = lambda a: jnp.asarray(a, dtype)  # noqa: E731
     zero = as_(np.zeros((b, 3)))
+    com_hi = com.astype(dtype)
     return Bodies(
-        com=as_(com),
+        com=as_(com_hi),
+        com_lo=as_(com - com_hi.astype(np.float64)),
         vel=as_(v_b),
         quat=as_(quat),
         w_body=as_(w_body),
@@ -136,11 +143,18 @@ def bodies_from_members(pos, vel, spin, mass, radius, body, dtype) -> Bodies:
     )
 
 
-def member_motion(bodies: Bodies, body: Array, com, vel, quat, spin_space):
-    """Member positions, velocities and spins ``(N, 3)`` of rigid bodies."""
+def member_motion(bodies: Bodies, body: Array, com, vel, quat, spin_space, com_lo=None):
+    """Member positions, velocities, spins and lever arms ``(N, 3)`` of rigid bodies.
+
+    Positions are a float pair ``(pos, pos_lo)`` from the centres of mass
+    ``com + com_lo`` (``com_lo`` defaults to the bodies' own).
+    """
     arm = quat_rotate(quat[body], bodies.offsets)
     w = spin_space[body]
-    return com[body] + arm, vel[body] + jnp.cross(w, arm), w, arm
+    com_lo = bodies.com_lo if com_lo is None else com_lo
+    hi, err = fp.two_sum(com[body], arm)
+    pos = fp.fast_two_sum(hi, err + com_lo[body])
+    return pos, vel[body] + jnp.cross(w, arm), w, arm
 
 
 def body_sums(force: Array, torque: Array, arm: Array, body: Array, n_bodies: int, naive=False):

@@ -32,6 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ._errors import InputError
+
 __all__ = [
     "calibrate",
     "Calibration",
@@ -53,7 +55,7 @@ class Interval:
 
     def __post_init__(self):
         if not self.hi > self.lo:
-            raise ValueError(f"Interval needs hi > lo, got ({self.lo}, {self.hi}).")
+            raise InputError(f"Interval needs hi > lo, got ({self.lo}, {self.hi}).")
 
     def forward(self, u):
         return self.lo + (self.hi - self.lo) * jax.nn.sigmoid(u)
@@ -116,7 +118,7 @@ def _transform(bound, start: float):
         if hi is None or hi == math.inf:
             return Positive(lo=float(lo), scale=abs(start - float(lo)) or 1.0)
         return Interval(float(lo), float(hi))
-    raise ValueError(
+    raise InputError(
         f"bound {bound!r}: give (lo, hi), (lo, None), jaxdem.Interval, jaxdem.Positive or None."
     )
 
@@ -222,15 +224,15 @@ def calibrate(
     t0 = time.perf_counter()
     names = tuple(initial)
     if not names:
-        raise ValueError("calibrate: give at least one parameter in initial.")
+        raise InputError("calibrate: give at least one parameter in initial.")
     bounds = dict(bounds or {})
     unknown = set(bounds) - set(names)
     if unknown:
-        raise ValueError(f"calibrate: bounds for {sorted(unknown)} which are not in initial.")
+        raise InputError(f"calibrate: bounds for {sorted(unknown)} which are not in initial.")
     transforms = [_transform(bounds.get(k), float(initial[k])) for k in names]
     for k, tr in zip(names, transforms, strict=True):
         if not tr.contains(float(initial[k])):
-            raise ValueError(f"calibrate: initial {k} = {initial[k]} lies outside its bounds {tr}.")
+            raise InputError(f"calibrate: initial {k} = {initial[k]} lies outside its bounds {tr}.")
     measured = jnp.asarray(measured)
     sigma_given = sigma is not None
     if sigma is None:
@@ -248,7 +250,7 @@ def calibrate(
     def residuals_of(p: dict):
         pred = jnp.asarray(model(p))
         if pred.shape != measured.shape:
-            raise ValueError(
+            raise InputError(
                 f"calibrate: model returned shape {pred.shape}, measured has {measured.shape}."
             )
         return (pred - measured) / sigma
@@ -257,7 +259,7 @@ def calibrate(
         return residuals_of(physical(u)).ravel()
 
     if mode not in ("auto", "forward", "reverse"):
-        raise ValueError(f"calibrate: mode must be 'auto', 'forward' or 'reverse', got {mode!r}.")
+        raise InputError(f"calibrate: mode must be 'auto', 'forward' or 'reverse', got {mode!r}.")
 
     def plain_loss(u):
         r = residuals_u(u)
@@ -411,7 +413,7 @@ def finite_difference_model(batched_model: Callable[[dict], jax.Array], rel_step
         in either mode.
     """
     if not rel_step > 0:
-        raise ValueError(f"finite_difference_model: rel_step must be > 0, got {rel_step!r}.")
+        raise InputError(f"finite_difference_model: rel_step must be > 0, got {rel_step!r}.")
 
     def one(p: dict):
         batch = {k: jnp.reshape(v, (1,)) for k, v in p.items()}

@@ -27,6 +27,7 @@ import optax
 from . import _shapes
 from ._calibrate import calibrate, finite_difference_model
 from ._ensemble import _CAPACITIES, Ensemble, set_param
+from ._errors import InputError
 from ._material import Material
 from ._runner import trajectory
 from ._simulation import Simulation
@@ -100,7 +101,7 @@ def rebound_case(
     mat = Material(k_n=1e4, e_n=e_n, mu_s=0.5)
     sim = Simulation.create(
         [[0.0, 0.0, radius + drop]], radius, density=2500.0, material=mat,
-        walls=plane((0, 0, 0), (0, 0, 1), mat), gravity=(0, 0, -G), dt=dt, smooth_onset=True,
+        walls=plane((0, 0, 0), (0, 0, 1), mat), gravity=(0, 0, -G), dt=dt,
         dtype=dtype,
     )  # fmt: skip
 
@@ -266,7 +267,7 @@ def repose_case(
     grain = _shapes.get_shape(shape, radius=radius)
     experiments = members if experiments is None else int(experiments)
     if members < 2 or experiments < 2:
-        raise ValueError("repose_case: members and experiments must each be >= 2 (a spread).")
+        raise InputError("repose_case: members and experiments must each be >= 2 (a spread).")
     n_grains = int(np.prod(grid))
     body_ids = np.repeat(np.arange(n_grains), grain.n_spheres)
     mat = Material(k_n=5e4, e_n=0.1, mu_s=mu_s)

@@ -19,6 +19,7 @@ from . import _io
 from . import _neighbors as nb
 from ._bodies import Bodies
 from ._contact import ContactModel
+from ._errors import InputError
 from ._gravity import Gravity, PointMasses
 from ._integrate import initial_history
 from ._material import Material
@@ -31,6 +32,9 @@ from ._walls import Walls
 __all__ = ["save_simulation", "load_simulation", "system_to_json", "system_from_json"]
 
 FORMAT = "jaxdem-snapshot-1"
+# Leaves added after the format was fixed: snapshots written before them load
+# with zeros there (the low parts of float-pair positions).
+_ADDED_LATER = ("state/pos_lo", "state/bodies/com_lo")
 
 
 def _name(path) -> str:
@@ -65,11 +69,24 @@ def system_from_json(data: dict) -> System:
         nb["periodic_box"] = tuple(nb["periodic_box"])
     return System(
         neighbors=NeighborConfig(**nb),
-        model=ContactModel(**data["model"]),
+        model=ContactModel(**_model_fields(data["model"])),
         rotation=RotationSolver(**data.get("rotation", {})),
         naive_reduction=bool(data.get("naive_reduction", False)),
         gravity=None if data.get("gravity") is None else Gravity(**data["gravity"]),
     )
+
+
+def _model_fields(model: dict) -> dict:
+    """ContactModel fields of a stored model; ``smooth_onset`` (before ``onset``) is dropped.
+
+    A snapshot written before ``onset`` existed ran the plain law: it resumes with
+    ``onset="step"``, so the continued run is the one that was started.
+    """
+    model = dict(model)
+    if "smooth_onset" in model:
+        model.pop("smooth_onset")
+        model.setdefault("onset", "step")
+    return model
 
 
 def save_simulation(path, sim: Simulation, attrs: dict | None = None) -> Path:
@@ -100,7 +117,7 @@ def _template(
         z3, z1 = jnp.zeros((n_bodies, 3), dtype), jnp.zeros((n_bodies,), dtype)
         bodies = Bodies(
             com=z3, vel=z3, quat=jnp.zeros((n_bodies, 4), dtype), w_body=z3, mass=z1,
-            inertia=z3, force=z3, torque=z3, offsets=jnp.zeros((n, 3), dtype),
+            inertia=z3, force=z3, torque=z3, offsets=jnp.zeros((n, 3), dtype), com_lo=z3,
         )  # fmt: skip
         state = dataclasses.replace(state, bodies=bodies)
     if n_points is not None:
@@ -130,7 +147,14 @@ def load_simulation(path) -> tuple[Simulation, dict]:
     arrays, attrs = _io.read_snapshot(path)
     meta = attrs.get("jaxdem")
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a jaxdem simulation snapshot ({FORMAT}).")
+        raise InputError(f"{path} is not a jaxdem simulation snapshot ({FORMAT}).")
+    dtype = np.dtype(meta["dtype"])
+    if dtype == np.float64 and jnp.result_type(float) != np.float64:
+        raise InputError(
+            f"{path} holds a float64 simulation but JAX's 64-bit mode is off, so it would be "
+            "truncated to float32: call jax.config.update('jax_enable_x64', True) first (the "
+            "jaxdem command does this by itself when it resumes a float64 run)."
+        )
     system = system_from_json(meta["system"])
     template = _template(
         meta["n"],
@@ -144,10 +168,12 @@ def load_simulation(path) -> tuple[Simulation, dict]:
     for prefix, tree in (("state", template.state), ("params", template.params)):
         flat, treedef = jax.tree_util.tree_flatten_with_path(tree)
         leaves = []
-        for p, _ in flat:
+        for p, leaf in flat:
             key = f"{prefix}/{_name(p)}"
+            if key not in arrays and key in _ADDED_LATER:
+                arrays[key] = np.zeros(np.shape(leaf), np.asarray(leaf).dtype)
             if key not in arrays:
-                raise ValueError(f"{path}: missing dataset {key!r}; the file is incomplete.")
+                raise InputError(f"{path}: missing dataset {key!r}; the file is incomplete.")
             leaves.append(jnp.asarray(arrays[key]))
         out.append(jax.tree_util.tree_unflatten(treedef, leaves))
     sim = Simulation(state=out[0], params=out[1], system=system)

@@ -44,45 +44,64 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _given(argv) -> set[str]:
+    """The options written on the command line (not left at their defaults)."""
+    parser = _parser()
+
+    def suppress(p):
+        for action in p._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for sub in action.choices.values():
+                    suppress(sub)
+            elif action.dest != "help":
+                action.default = argparse.SUPPRESS
+
+    suppress(parser)
+    return set(vars(parser.parse_args(argv)))
+
+
+_DRIVER_OPTIONS = {"command", "scenario", "out", "resume", "overwrite", "save_every", "no_vtk",
+                   "no_progress"}  # fmt: skip
+
+
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = _parser().parse_args(argv)
     if args.command != "run":
         return 2
-    settings = {
-        k: v
-        for k, v in vars(args).items()
-        if k
-        not in {
-            "command",
-            "scenario",
-            "out",
-            "resume",
-            "overwrite",
-            "save_every",
-            "no_vtk",
-            "no_progress",
-        }
-    }
+    settings = {k: v for k, v in vars(args).items() if k not in _DRIVER_OPTIONS}
     if args.resume is not None and args.out is not None:
         print("jaxdem: give either --out or --resume, not both.", file=sys.stderr)
         return 2
-    import jax
-
-    if args.dtype == "float64":
-        jax.config.update("jax_enable_x64", True)
-    enable_compilation_cache()
-    from ._scenarios._driver import run_scenario
-
-    if args.resume is not None:  # only --steps may change on resume
-        settings = {"steps": settings.get("steps")}
+    dtype = args.dtype
+    save_every = args.save_every
     try:
+        if args.resume is not None:
+            # A resumed run keeps everything it was started with: its precision is read
+            # from the folder (before JAX starts), and an option given now that
+            # contradicts a stored one is refused by run_scenario, naming both values.
+            from pathlib import Path
+
+            from ._scenarios._driver import stored_run
+
+            stored = stored_run(Path(args.resume), args.scenario)
+            dtype = stored["settings"].get("dtype", "float32")
+            given = _given(argv)
+            settings = {k: v for k, v in settings.items() if k in given}
+        import jax
+
+        if dtype == "float64":
+            jax.config.update("jax_enable_x64", True)
+        enable_compilation_cache()
+        from ._scenarios._driver import run_scenario
+
         summary = run_scenario(
             args.scenario,
             args.out,
             resume=args.resume,
             overwrite=args.overwrite,
             progress=not args.no_progress,
-            save_every=args.save_every,
+            save_every=save_every,
             vtk=not args.no_vtk,
             **settings,
         )

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from . import _vec as V
+from ._errors import InputError
 from ._material import Material, damping_factor
 from ._vec import V3
 
@@ -37,32 +38,47 @@ class ContactModel(eqx.Module):
             truncation, continuous, smooth gradients). ``"reset"`` is
             pkdgrav's rule (Schwartz et al. 2012 with b = 0): the spring is
             set to zero and ``F_T = min(mu_s |F_N|, C_t |u_t|) t_hat``.
-        rolling: include the rolling spring-dashpot-slider.
-        twisting: include the twisting spring-dashpot-slider.
+        rolling: include the rolling spring-dashpot-slider: ``True``,
+            ``False``, or ``None`` (default: decided where the parameters are
+            known, see :func:`jaxdem._system.resolved`: on when any ``mu_r``
+            is nonzero, and always when the parameters are traced, so
+            ``jax.grad`` with respect to ``mu_r`` is right even at 0).
+        twisting: the same for the twisting spring-dashpot-slider and ``mu_t``.
         clip_attractive: clip the normal force at zero when the dashpot would
             make it attractive near separation. Off by default, so a binary
-            collision returns exactly ``e_n`` (physics.md Sect. 2).
-        smooth_onset: limit the normal dashpot to ``C_n x / dt`` (it can do no
-            more than the overlap allows in one step), so the force rises
-            continuously from zero at contact onset and falls to zero at
-            separation. Off by default. Turn it on to differentiate outcomes
-            through collisions: with the plain dashpot the force jumps to
-            ``C_n |u_n|`` at the first overlapping step, so an outcome is a
-            sawtooth in any parameter that shifts when a contact starts, and
-            its gradient (the sawtooth's slope) is biased. See docs/gradients.md.
+            collision returns ``e_n`` (docs/model.md).
+        onset: how the dashpot enters and leaves a contact between two steps.
+            ``"resolved"`` (default) weights it by the fraction of the step's
+            normal travel ``|u_n| dt`` spent in contact,
+            ``w = clip(1/2 + x / (|u_n| dt), 0, 1)`` (a contact whose overlap
+            is within half a step's travel of zero), so the impulse of the
+            step that starts or ends a contact is that of the part of the step
+            in contact. The forces are then continuous in time and in every
+            parameter: the step-phase error of the restitution is second order
+            in dt (measured at tau/50, e_n = 0.5: 0.18% worst case against
+            1.9%), and pathwise derivatives through collisions equal the trend
+            (d v_out / d e_n 0.99985 against a secant of 0.99974, where the
+            plain law gives 0.974). ``"step"``: the plain law of Schwartz et
+            al. (2012) and the peer codes, the full dashpot from the first
+            overlapping step (docs/model.md, docs/gradients.md).
     """
 
     friction: Literal["cundall", "reset"] = eqx.field(default="cundall", static=True)
-    rolling: bool = eqx.field(default=False, static=True)
-    twisting: bool = eqx.field(default=False, static=True)
+    rolling: bool | None = eqx.field(default=None, static=True)
+    twisting: bool | None = eqx.field(default=None, static=True)
     clip_attractive: bool = eqx.field(default=False, static=True)
-    smooth_onset: bool = eqx.field(default=False, static=True)
+    onset: Literal["resolved", "step"] = eqx.field(default="resolved", static=True)
 
     def __check_init__(self):
         if self.friction not in ("cundall", "reset"):
-            raise ValueError(
+            raise InputError(
                 f"ContactModel: unknown friction rule {self.friction!r}; "
                 "choose 'cundall' (Cundall-Strack rescaling) or 'reset' (pkdgrav)."
+            )
+        if self.onset not in ("resolved", "step"):
+            raise InputError(
+                f"ContactModel: unknown onset {self.onset!r}; choose 'resolved' (default) or "
+                "'step' (the plain law)."
             )
 
 
@@ -108,6 +124,11 @@ class ContactGeometry(NamedTuple):
     arm_coef: Array
     r_eff: Array
     mass: Array
+
+
+# Below this normal travel per step [m] a contact's onset is not resolved (it would
+# be narrower than 1e-19 m); keeps x / travel and its derivatives finite.
+_TINY_TRAVEL = 1e-19
 
 
 def _carry(vec: V3, n_hat: V3, angle) -> V3:
@@ -166,10 +187,17 @@ def contact_law(
     sqrt_km = jnp.sqrt(mat.k_n * geom.mass)
     c_n = damping_factor(mat.e_n) * sqrt_km
     damping = c_n * u_dot_n
-    if model.smooth_onset:
-        limit = c_n * jnp.maximum(x, 0.0) / dt
-        damping = jnp.clip(damping, -limit, limit)
-    f_n_mag = mat.k_n * x - damping  # > 0 is repulsive (along -n_hat on p)
+    if model.onset == "resolved":
+        # Within half a step's normal travel of x = 0 the contact is entered or
+        # left during the step: weight the dashpot by the part of the step in
+        # contact (1/2 at x = 0). The law then acts from x = -|u_n| dt / 2.
+        travel = jnp.abs(u_dot_n) * dt
+        zone = (jnp.abs(x) < 0.5 * travel) & (travel > _TINY_TRAVEL)
+        inside = 0.5 + x / jnp.where(zone, travel, 1.0)
+        weight = jnp.where(zone, inside, jnp.where(touching, 1.0, 0.0))
+        damping = damping * weight
+        touching = weight > 0  # where the law acts (diagnostics count x > 0)
+    f_n_mag = mat.k_n * jnp.maximum(x, 0.0) - damping  # > 0 is repulsive (along -n_hat on p)
     if model.clip_attractive:
         f_n_mag = jnp.maximum(f_n_mag, 0.0)
 

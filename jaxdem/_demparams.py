@@ -26,7 +26,7 @@ import warnings
 
 import numpy as np
 
-from ._errors import JaxdemWarning, OverlapWarning
+from ._errors import InputError, JaxdemWarning, OverlapWarning
 from ._material import Material
 
 __all__ = ["ParameterSuggestion", "ParameterCheck", "suggest_parameters", "check_parameters"]
@@ -60,14 +60,14 @@ def _positive(name, value):
     """Return ``value`` as a float64 array, or raise if any entry is not finite and > 0."""
     arr = np.asarray(value, dtype=np.float64)
     if arr.size == 0 or not np.all(np.isfinite(arr)) or not np.all(arr > 0):
-        raise ValueError(f"{name} must be finite and > 0 (got {value!r}).")
+        raise InputError(f"{name} must be finite and > 0 (got {value!r}).")
     return arr
 
 
 def _restitution(name, value):
     e = float(value)
     if not 0.0 < e <= 1.0:
-        raise ValueError(f"{name} must lie in (0, 1]; use {name}=1 for no damping (got {value!r}).")
+        raise InputError(f"{name} must lie in (0, 1]; use {name}=1 for no damping (got {value!r}).")
     return e
 
 
@@ -203,21 +203,21 @@ def suggest_parameters(
     """
     s = np.min(_positive("radius", radius))
     if not 0.0 < float(overlap) < 0.5:
-        raise ValueError(
+        raise InputError(
             f"overlap is a fraction of the radius and must lie in (0, 0.5), e.g. 0.01 "
             f"(got {overlap!r}); overlaps of 50% are fatal (physics.md Sect. 3)."
         )
     overlap = np.float64(overlap)
     if not 0.0 < float(packing) <= 1.0:
-        raise ValueError(f"packing must lie in (0, 1], e.g. 0.6 (got {packing!r}).")
+        raise InputError(f"packing must lie in (0, 1], e.g. 0.6 (got {packing!r}).")
     packing = np.float64(packing)
     e_n = _restitution("e_n", e_n)
     e_t = _restitution("e_t", e_t)
     if isinstance(steps_per_contact, bool) or int(steps_per_contact) != steps_per_contact:
-        raise ValueError(f"steps_per_contact must be an integer (got {steps_per_contact!r}).")
+        raise InputError(f"steps_per_contact must be an integer (got {steps_per_contact!r}).")
     steps_per_contact = int(steps_per_contact)
     if steps_per_contact < 1:
-        raise ValueError(f"steps_per_contact must be >= 1 (got {steps_per_contact}).")
+        raise InputError(f"steps_per_contact must be >= 1 (got {steps_per_contact}).")
 
     rho = None if density is None else _positive("density", density)
     if mass is not None:
@@ -226,10 +226,10 @@ def suggest_parameters(
         r_all = np.asarray(radius, dtype=np.float64)
         m = np.max(4.0 / 3.0 * math.pi * r_all**3 * rho)
     else:
-        raise ValueError("Give mass= (heaviest body, kg) or density= (kg/m^3).")
+        raise InputError("Give mass= (heaviest body, kg) or density= (kg/m^3).")
 
     if (gravity is None) != (height is None):
-        raise ValueError("The gravity regime needs both gravity= (m/s^2) and height= (m).")
+        raise InputError("The gravity regime needs both gravity= (m/s^2) and height= (m).")
 
     x_max = overlap * s
     notes = []
@@ -258,7 +258,7 @@ def suggest_parameters(
         if v_max is None or np.max(v_max) < v_ff:
             notes.append("grains falling from the pile top reach it; consider v_max >= that speed")
     if not candidates:
-        raise ValueError(
+        raise InputError(
             "No regime given: pass v_max= (kinetic), pressure= (static) or gravity= and height= "
             "(static pile)."
         )
@@ -364,7 +364,7 @@ def check_parameters(material, radius, mass, dt, v_max=None) -> ParameterCheck:
     m = np.max(_positive("mass", mass))
     dt_arr = _positive("dt", dt)
     if dt_arr.ndim:
-        raise ValueError(f"dt must be a scalar (got shape {dt_arr.shape}).")
+        raise InputError(f"dt must be a scalar (got shape {dt_arr.shape}).")
     dt = np.float64(dt_arr)
     k_n = _positive("material.k_n", np.asarray(material.k_n))
     e_n = np.asarray(material.e_n, dtype=np.float64)

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._errors import OverlapError, OverlapWarning, SimulationError
+from ._errors import InputError, OverlapError, OverlapWarning, SimulationError
 from ._runner import (
     OVERLAP_FATAL,
     OVERLAP_WARN,
@@ -36,10 +36,11 @@ from ._runner import (
     _progress,
     _reset_overlap,
     _unit_segment,
+    checked,
 )
 from ._simulation import Simulation, grow, resize_state
 from ._state import State
-from ._system import Params, System
+from ._system import Params, System, resolved
 
 __all__ = ["Ensemble", "Sweep", "sweep", "set_param", "get_param", "AXIS"]
 
@@ -71,17 +72,17 @@ class Ensemble(eqx.Module):
         """
         sims = list(sims)
         if not sims:
-            raise ValueError("Ensemble.stack needs at least one simulation.")
+            raise InputError("Ensemble.stack needs at least one simulation.")
         first = sims[0]
         if first.system.gravity is not None and first.system.gravity.method == "fast":
-            raise ValueError(
+            raise InputError(
                 "ensembles with Gravity(method='fast') are not supported (each member would "
                 "need its own host-built tree plan); use method='direct'."
             )
         base = _without_capacities(first.system)
         for i, s in enumerate(sims[1:], 1):
             if _without_capacities(s.system) != base:
-                raise ValueError(
+                raise InputError(
                     f"Ensemble.stack: member {i} has a different System than member 0 "
                     f"({_difference(first.system, s.system)}); members must share the contact "
                     "model, neighbour search settings, rotation solver and gravity settings."
@@ -110,18 +111,18 @@ class Ensemble(eqx.Module):
         values = {k: v if isinstance(v, jax.Array) else np.asarray(v) for k, v in values.items()}
         for name, v in values.items():
             if jnp.ndim(v) < 1:
-                raise ValueError(f"Ensemble.replicate: {name} needs one value per member (1-d).")
+                raise InputError(f"Ensemble.replicate: {name} needs one value per member (1-d).")
         sizes = {int(jnp.shape(v)[0]) for v in values.values()}
         if size is not None:
             sizes.add(int(size))
         if len(sizes) != 1:
-            raise ValueError(
+            raise InputError(
                 f"Ensemble.replicate: give size= or per-member values of one common length "
                 f"(got lengths {sorted(sizes)})."
             )
         m = sizes.pop()
         if m < 1:
-            raise ValueError("an ensemble needs at least one member.")
+            raise InputError("an ensemble needs at least one member.")
         ens = cls.stack([sim])
         state, params = jax.tree.map(
             lambda x: jnp.broadcast_to(x, (m,) + x.shape[1:]), (ens.state, ens.params)
@@ -169,7 +170,7 @@ class Ensemble(eqx.Module):
         """
         devices = list(jax.devices() if devices is None else devices)
         if self.size % len(devices):
-            raise ValueError(
+            raise InputError(
                 f"cannot split {self.size} members evenly over {len(devices)} devices; use a "
                 f"multiple of {len(devices)} members."
             )
@@ -184,14 +185,16 @@ class Ensemble(eqx.Module):
         return dataclasses.replace(self, state=state, params=params)
 
     # -- advancing ------------------------------------------------------------
-    def advance(self, n_steps: int, *, checkpoint=False) -> Ensemble:
-        """``n_steps`` steps of every member in one compiled call, without overflow handling.
+    def advance(self, n_steps: int, *, checkpoint=False, throw: bool = True) -> Ensemble:
+        """``n_steps`` steps of every member in one compiled call, with fixed capacities.
 
-        Pure and differentiable; ``checkpoint`` as in :func:`jaxdem.advance`.
+        Pure and differentiable; ``checkpoint`` and ``throw`` as in
+        :func:`jaxdem.advance` (an overflow or non-finite state of any member raises).
         """
         _check_multiple(n_steps, self.system)
         seg = _unit_segment(n_steps, _every(self.system), checkpoint)
-        state = _ensemble_evolve(self.state, self.params, self.system, n_steps, seg)
+        system = resolved(self.system, self.params)
+        state = _ensemble_evolve(self.state, self.params, system, n_steps, seg, throw)
         return dataclasses.replace(self, state=state)
 
     def run(
@@ -212,7 +215,7 @@ class Ensemble(eqx.Module):
         """
         n_steps = int(n_steps)
         if n_steps < 0:
-            raise ValueError(f"n_steps must be >= 0, got {n_steps}.")
+            raise InputError(f"n_steps must be >= 0, got {n_steps}.")
         k = _every(self.system)
         _check_multiple(n_steps, self.system)
         chunk = int(chunk or min(max(n_steps, 1), k * max(1000 // k, 1)))
@@ -224,7 +227,7 @@ class Ensemble(eqx.Module):
                 n = min(chunk, n_steps - done)
                 start = _reset_overlap(ens)
                 while True:
-                    new = start.advance(n)
+                    new = start.advance(n, throw=False)
                     nbrs = jax.tree.map(lambda x: jnp.max(x, axis=0), new.state.nbrs)
                     if not bool(nbrs.overflow):
                         break
@@ -277,12 +280,13 @@ class Ensemble(eqx.Module):
         return f"Ensemble(M={self.size}, N={self.state.n}, walls={walls})"
 
 
-@functools.partial(jax.jit, static_argnums=(3, 4))
-def _ensemble_evolve(state, params, system, n_steps, segment):
+@functools.partial(jax.jit, static_argnums=(3, 4, 5))
+def _ensemble_evolve(state, params, system, n_steps, segment, throw=True):
     every = _every(system) if segment else None
 
     def one(s, p):
-        return _evolve(s, p, system, n_steps, every=every, segment=segment)[0]
+        s = _evolve(s, p, system, n_steps, every=every, segment=segment)[0]
+        return checked(s) if throw else s
 
     return jax.vmap(one, axis_name=system.ensemble_axis)(state, params)
 
@@ -302,7 +306,7 @@ def _targets(name: str) -> list[tuple[str, ...]]:
 def _get(obj, path):
     for attr in path:
         if not hasattr(obj, attr):
-            raise ValueError(
+            raise InputError(
                 f"unknown parameter {'.'.join(path)!r}: use a Material field "
                 f"({', '.join(_MATERIAL_FIELDS)}), or a path into Params such as "
                 "'material.mu_s', 'walls.material.e_n', 'walls.amplitude', 'gravity' or 'dt'."
@@ -356,13 +360,13 @@ def _check_same_shapes(trees) -> None:
     ref_def = jax.tree.structure(trees[0])
     for i, t in enumerate(trees[1:], 1):
         if jax.tree.structure(t) != ref_def:
-            raise ValueError(
+            raise InputError(
                 f"Ensemble.stack: member {i} is structured differently from member 0 (free "
                 "spheres vs aggregates, point masses, or walls differ)."
             )
         for (path, a), b in zip(ref[0], jax.tree.leaves(t), strict=True):
             if np.shape(a) != np.shape(b):
-                raise ValueError(
+                raise InputError(
                     f"Ensemble.stack: {jax.tree_util.keystr(path)} has shape {np.shape(b)} in "
                     f"member {i} but {np.shape(a)} in member 0; members need the same number "
                     "of particles, bodies and walls."
@@ -392,7 +396,7 @@ class Sweep:
 
         y = np.asarray(self.outcomes)
         if y.ndim != 1:
-            raise ValueError(f"Sweep.plot draws scalar outcomes; these have shape {y.shape[1:]}.")
+            raise InputError(f"Sweep.plot draws scalar outcomes; these have shape {y.shape[1:]}.")
         if ax is None:
             _, ax = plt.subplots(figsize=(5, 3.5))
         ax.plot(self.values, y, **({"marker": "o"} | style))

@@ -5,9 +5,15 @@ higher index ``hi``; the force on ``hi`` is exactly minus the force on
 ``lo`` and the moments are equal and opposite, so linear and angular momentum
 are conserved to round-off. Per-particle sums are ``segment_sum`` over the
 pair ends (out-of-range sentinel entries are dropped).
+
+Both laws take the particles as one :class:`Particles` value. Pair
+displacements use the float-pair positions (``_floatpair``), so they are
+resolved at the scale of the separation, not of the coordinates.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -20,7 +26,36 @@ from ._neighbors import NeighborConfig, displacement
 from ._vec import V3
 from ._walls import Walls
 
-__all__ = ["pair_forces", "wall_forces"]
+__all__ = ["Particles", "pair_forces", "wall_forces"]
+
+
+class Particles(NamedTuple):
+    """What the contact laws read of every particle (components as :class:`V3`, ``(N,)``).
+
+    pos, pos_lo: centre as a float pair ``pos + pos_lo`` [m].
+    vel: velocity [m/s] (the predicted one, in the step).
+    spin: angular velocity [rad/s].
+    radius: ``(N,)`` sphere radius [m].
+    mass: ``(N,)`` mass of the dashpots' reduced mass [kg] (the body's for
+        aggregate members).
+    """
+
+    pos: V3
+    pos_lo: V3
+    vel: V3
+    spin: V3
+    radius: Array
+    mass: Array
+
+    @classmethod
+    def of(cls, state, vel, spin) -> Particles:
+        """The particles of ``state`` moving with ``vel`` and ``spin`` ``(N, 3)``."""
+        pos, lo, v, w = (V3.from_array(a, axis=1) for a in (state.pos, state.pos_lo, vel, spin))
+        return cls(pos, lo, v, w, state.radius, state.contact_mass)
+
+    def take(self, k) -> Particles:
+        """The particles at indices ``k`` (any shape)."""
+        return jax.tree.map(lambda c: c[k], self)
 
 
 def _segment(values: V3, ids, n) -> V3:
@@ -32,33 +67,27 @@ def pair_forces(
     cfg: NeighborConfig,
     mat: Material,
     dt,
-    pos: V3,
-    vel: V3,
-    spin: V3,
-    radius: Array,
-    cmass: Array,
+    particles: Particles,
     lo: Array,
     hi: Array,
     hist: ContactHistory,
 ):
     """Per-particle contact force and torque from the pair list ``lo``, ``hi`` ``(P,)``.
 
-    ``pos``, ``vel``, ``spin`` are :class:`V3` of ``(N,)`` components.
     Returns ``force`` and ``torque`` (:class:`V3`, ``(N,)``), the new pair
     history, the number of touching pairs and the largest overlap / smaller
     radius.
     """
-    n = radius.shape[0]
+    n = particles.radius.shape[0]
     valid = hi < n
-    i, j = jnp.minimum(lo, n - 1), jnp.minimum(hi, n - 1)
-    take = lambda f, k: f.map(lambda c: c[k])  # noqa: E731
+    a = particles.take(jnp.minimum(lo, n - 1))
+    b = particles.take(jnp.minimum(hi, n - 1))
     # XLA's CPU backend does not fuse sibling outputs: every output of a fused
     # graph recomputes the whole graph. Barriers between the stages below keep
     # each stage small (measured: ~2x faster step).
     gathered = (
-        radius[i], radius[j], cmass[i], cmass[j],
-        take(spin, i), take(spin, j), take(vel, j) - take(vel, i),
-        displacement(take(pos, j), take(pos, i), cfg),
+        a.radius, b.radius, a.mass, b.mass, a.spin, b.spin, b.vel - a.vel,
+        displacement(b.pos, a.pos, cfg) + (b.pos_lo - a.pos_lo),
     )  # fmt: skip
     s_lo, s_hi, m_lo, m_hi, w_lo, w_hi, dv, rho = jax.lax.optimization_barrier(gathered)
     d = V.safe_norm(rho)
@@ -98,11 +127,7 @@ def wall_forces(
     walls: Walls,
     time,
     dt,
-    pos: V3,
-    vel: V3,
-    spin: V3,
-    radius: Array,
-    cmass: Array,
+    particles: Particles,
     wall_p: Array,
     wall_w: Array,
     hist: ContactHistory,
@@ -112,24 +137,23 @@ def wall_forces(
     The wall is a neighbour of infinite mass and radius; the contact point is
     on the wall surface, so the lever arm is the centre's distance to it.
     """
-    n = radius.shape[0]
+    n = particles.radius.shape[0]
     if walls.count == 0:
-        zero = pos * 0.0
-        return zero, zero, hist, jnp.asarray(0), jnp.asarray(0.0, radius.dtype)
+        zero = particles.pos * 0.0
+        return zero, zero, hist, jnp.asarray(0), jnp.asarray(0.0, particles.radius.dtype)
     valid = wall_p < n
-    i = jnp.minimum(wall_p, n - 1)
+    p = particles.take(jnp.minimum(wall_p, n - 1))
     rows = lambda a: V3.from_array(a[wall_w], axis=1)  # noqa: E731
     wall_pos, wall_vel, normal = (
         rows(walls.position(time)),
         rows(walls.velocity(time)),
         rows(walls.normal),
     )
-    take = lambda f: f.map(lambda c: c[i])  # noqa: E731
-    s, w_p = radius[i], take(spin)
-    dist = V.dot(take(pos) - wall_pos, normal)  # centre to plane
+    s, w_p = p.radius, p.spin
+    dist = V.dot((p.pos - wall_pos) + p.pos_lo, normal)  # centre to plane
     overlap = jnp.where(valid & (dist > -s), s - dist, 0.0)
     n_hat = -normal  # from particle to wall
-    u = wall_vel - take(vel) + V.cross(n_hat, w_p) * dist
+    u = wall_vel - p.vel + V.cross(n_hat, w_p) * dist
     geom = ContactGeometry(
         n_hat=n_hat,
         overlap=overlap,
@@ -138,7 +162,7 @@ def wall_forces(
         w_mean=w_p * 0.5,
         arm_coef=V.safe_div(-1.0, 2.0 * dist),
         r_eff=s,
-        mass=cmass[i],
+        mass=p.mass,
     )
     mat = jax.tree.map(lambda x: x[wall_w], walls.material)
     force, f_t, moment, hist = contact_law(model, mat, dt, geom, hist)

@@ -28,6 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ._errors import InputError
+
 __all__ = [
     "gravity_accelerations",
     "gravity_potential_energy",
@@ -76,21 +78,21 @@ def gravity_accelerations(
         ``(N, 3)`` accelerations [m/s^2], in the dtype of ``positions``.
     """
     if method not in METHODS:
-        raise ValueError(f"unknown gravity method {method!r}; choose one of {', '.join(METHODS)}.")
+        raise InputError(f"unknown gravity method {method!r}; choose one of {', '.join(METHODS)}.")
     pos = jnp.asarray(positions)
     if pos.ndim != 2 or pos.shape[-1] != 3:
-        raise ValueError(f"positions must have shape (N, 3), got {pos.shape}.")
+        raise InputError(f"positions must have shape (N, 3), got {pos.shape}.")
     m = jnp.asarray(masses, pos.dtype)
     if m.shape != pos.shape[:1]:
-        raise ValueError(f"masses must have shape ({pos.shape[0]},), got {m.shape}.")
+        raise InputError(f"masses must have shape ({pos.shape[0]},), got {m.shape}.")
     if method == "fast":
         from ._gravity_fast import fast_accelerations
 
         return fast_accelerations(pos, m, softening, G=G, **fast_options)
     if fast_options:
-        raise ValueError(f"options {sorted(fast_options)} are for method='fast' only.")
+        raise InputError(f"options {sorted(fast_options)} are for method='fast' only.")
     if int(block) < 1:
-        raise ValueError(f"block must be >= 1, got {block}.")
+        raise InputError(f"block must be >= 1, got {block}.")
     eps = jnp.asarray(softening, pos.dtype)
     ax, ay, az = _direct(int(block), pos[:, 0], pos[:, 1], pos[:, 2], m, eps * eps)
     return jnp.asarray(G, pos.dtype) * jnp.stack([ax, ay, az], axis=-1)
@@ -240,16 +242,16 @@ class Gravity(eqx.Module):
 
     def __check_init__(self):
         if self.method not in STEP_METHODS:
-            raise ValueError(
+            raise InputError(
                 f"gravity method {self.method!r} is not available in the time step; choose "
                 f"{', '.join(STEP_METHODS)}."
             )
         if not 0 < self.theta < 1:
-            raise ValueError(f"Gravity(theta=...) must be in (0, 1), got {self.theta}.")
+            raise InputError(f"Gravity(theta=...) must be in (0, 1), got {self.theta}.")
         if int(self.every) < 1:
-            raise ValueError(f"Gravity(every=...) must be an integer >= 1, got {self.every}.")
+            raise InputError(f"Gravity(every=...) must be an integer >= 1, got {self.every}.")
         if int(self.block) < 1:
-            raise ValueError(f"Gravity(block=...) must be >= 1, got {self.block}.")
+            raise InputError(f"Gravity(block=...) must be >= 1, got {self.block}.")
 
 
 class PointMasses(eqx.Module):
@@ -274,13 +276,13 @@ class PointMasses(eqx.Module):
     def create(cls, positions, masses, velocities=None, dtype=None) -> PointMasses:
         pos = jnp.atleast_2d(jnp.asarray(positions, dtype))
         if pos.shape[-1] != 3:
-            raise ValueError(f"point-mass positions must have shape (P, 3), got {pos.shape}.")
+            raise InputError(f"point-mass positions must have shape (P, 3), got {pos.shape}.")
         mass = jnp.broadcast_to(jnp.asarray(masses, pos.dtype), pos.shape[:1])
         if not bool(jnp.all(mass > 0)):
-            raise ValueError("point masses must be > 0.")
+            raise InputError("point masses must be > 0.")
         vel = jnp.zeros_like(pos) if velocities is None else jnp.asarray(velocities, pos.dtype)
         if vel.shape != pos.shape:
-            raise ValueError(f"point-mass velocities must have shape {pos.shape}, got {vel.shape}.")
+            raise InputError(f"point-mass velocities must have shape {pos.shape}, got {vel.shape}.")
         return cls(pos=pos, vel=vel, mass=mass, acc=jnp.zeros_like(pos))
 
     @property

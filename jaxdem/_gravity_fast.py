@@ -58,6 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ._errors import InputError
 from ._gravity import G_SI
 
 __all__ = [
@@ -140,20 +141,20 @@ class FastPlan:
 def _check_knobs(theta, leaf_size, near_chunk, far_chunk, batch, margin):
     theta = float(theta)
     if not (0.0 < theta < 1.0) or not math.isfinite(theta):
-        raise ValueError(f"theta must lie in (0, 1), got {theta}.")
+        raise InputError(f"theta must lie in (0, 1), got {theta}.")
     for name, v in (("leaf_size", leaf_size), ("near_chunk", near_chunk),
                     ("far_chunk", far_chunk), ("batch", batch)):  # fmt: skip
         if int(v) != v or int(v) < 1:
-            raise ValueError(f"{name} must be a positive integer, got {v!r}.")
+            raise InputError(f"{name} must be a positive integer, got {v!r}.")
     margin = float(margin)
     if not (margin >= 0.0) or not math.isfinite(margin):
-        raise ValueError(f"margin must be finite and >= 0, got {margin}.")
+        raise InputError(f"margin must be finite and >= 0, got {margin}.")
     return theta, int(leaf_size), int(near_chunk), int(far_chunk), int(batch), margin
 
 
 def _check_order(order):
     if type(order) is not int or order not in ORDERS:
-        raise ValueError(f"order must be one of {ORDERS} (multipole order), got {order!r}.")
+        raise InputError(f"order must be one of {ORDERS} (multipole order), got {order!r}.")
     return int(order)
 
 
@@ -276,7 +277,7 @@ def build_plan(
     if source_leaf is None:
         source_leaf = leaf_size
     if int(source_leaf) != source_leaf or source_leaf < 1 or leaf_size % int(source_leaf):
-        raise ValueError(
+        raise InputError(
             f"source_leaf must be a positive divisor of leaf_size={leaf_size}, got {source_leaf!r}."
         )
     sl_ = int(source_leaf)
@@ -287,17 +288,17 @@ def build_plan(
         )
     pos = np.asarray(positions, np.float64)
     if pos.ndim != 2 or pos.shape[-1] != 3:
-        raise ValueError(f"positions must have shape (N, 3), got {pos.shape}.")
+        raise InputError(f"positions must have shape (N, 3), got {pos.shape}.")
     n = pos.shape[0]
     if n < 1:
-        raise ValueError("need at least one particle.")
+        raise InputError("need at least one particle.")
     if not np.all(np.isfinite(pos)):
-        raise ValueError("positions must be finite.")
+        raise InputError("positions must be finite.")
     m = np.ones(n) if masses is None else np.asarray(masses, np.float64)
     if m.shape != (n,):
-        raise ValueError(f"masses must have shape ({n},), got {m.shape}.")
+        raise InputError(f"masses must have shape ({n},), got {m.shape}.")
     if np.any(m < 0):
-        raise ValueError("masses must be >= 0.")
+        raise InputError("masses must be >= 0.")
 
     korder, lo, hi, left, right, depth = _kd_tree(pos, sl_)
     n_leaves = -(-n // sl_)
@@ -554,12 +555,12 @@ def evaluate(plan: FastPlan, positions, masses, softening=0.0, *, G=G_SI) -> Arr
     """Accelerations ``(N, 3)`` from a plan (jit/vmap/grad-able; see the module docstring)."""
     pos = jnp.asarray(positions)
     if pos.ndim != 2 or pos.shape[-1] != 3:
-        raise ValueError(f"positions must have shape (N, 3), got {pos.shape}.")
+        raise InputError(f"positions must have shape (N, 3), got {pos.shape}.")
     if pos.shape[0] != plan.n:
-        raise ValueError(f"the plan was built for {plan.n} particles, got {pos.shape[0]}.")
+        raise InputError(f"the plan was built for {plan.n} particles, got {pos.shape[0]}.")
     m = jnp.asarray(masses, pos.dtype)
     if m.shape != pos.shape[:1]:
-        raise ValueError(f"masses must have shape ({pos.shape[0]},), got {m.shape}.")
+        raise InputError(f"masses must have shape ({pos.shape[0]},), got {m.shape}.")
     eps = jnp.asarray(softening, pos.dtype)
     ax, ay, az = _evaluate(plan, pos[:, 0], pos[:, 1], pos[:, 2], m, eps * eps)
     return jnp.asarray(G, pos.dtype) * jnp.stack([ax, ay, az], axis=-1)
@@ -675,11 +676,11 @@ def fast_accelerations(
     if not isinstance(plan, FastPlan):
         raise TypeError(f"plan must be a FastPlan from build_plan, got {type(plan).__name__}.")
     if theta is not None and float(theta) != plan.theta:
-        raise ValueError(f"theta={theta} differs from the plan's theta={plan.theta}.")
+        raise InputError(f"theta={theta} differs from the plan's theta={plan.theta}.")
     if order is not None and order != plan.order:
-        raise ValueError(f"order={order} differs from the plan's order={plan.order}.")
+        raise InputError(f"order={order} differs from the plan's order={plan.order}.")
     if leaf_size is not None and int(leaf_size) != plan.leaf_size:
-        raise ValueError(f"leaf_size={leaf_size} differs from the plan's {plan.leaf_size}.")
+        raise InputError(f"leaf_size={leaf_size} differs from the plan's {plan.leaf_size}.")
     return evaluate(plan, positions, masses, softening, G=G)
 
 

@@ -14,32 +14,38 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from . import _floatpair as fp
 from . import _neighbors as nb
 from ._bodies import body_sums, member_motion, momentum_of, spin_from_momentum
 from ._contact import ContactHistory
-from ._forces import pair_forces, wall_forces
+from ._errors import InputError
+from ._forces import Particles, pair_forces, wall_forces
 from ._gravity import gravity_accelerations, point_mass_accelerations, point_mass_field
 from ._gravity_fast import fast_accelerations
 from ._rigid import quat_rotate, rotate_bodies
 from ._state import Contacts, Diagnostics, State
-from ._system import Params, System
-from ._vec import V3
+from ._system import Params, System, resolved
 
 __all__ = ["step", "impulse_step", "accelerations", "gravity_field", "wrap_periodic"]
 
 
-def wrap_periodic(pos, system: System):
+def wrap_periodic(pos, pos_lo, system: System):
+    """Positions (a float pair) wrapped into the periodic box ``[0, L)^3``, if any."""
     box = system.neighbors.periodic_box
     if box is None:
-        return pos
-    return jnp.mod(pos, jnp.asarray(box, pos.dtype))
+        return pos, pos_lo
+    side = jnp.asarray(box, pos.dtype)
+    shift = -side * jnp.floor(pos / side)  # a whole number of box lengths, exact
+    hi, err = fp.two_sum(pos, shift)
+    return fp.fast_two_sum(hi, pos_lo + err)
 
 
-def _rebuild(state: State, pos, wall_pos, params: Params, system: System):
+def _rebuild(state: State, pos, wall_pos, params: Params, system: System, reach):
     cfg = system.neighbors
     fresh = nb.build(
-        pos, state.radius, state.body, cfg, wall_pos, params.walls.normal, state.nbrs.n_builds
-    )
+        pos, state.radius, state.body, cfg, wall_pos, params.walls.normal, state.nbrs.n_builds,
+        reach,
+    )  # fmt: skip
     pairs, walls = nb.remap_history(
         state.nbrs, fresh, state.contacts.pairs, state.contacts.walls, params.walls.count
     )
@@ -61,7 +67,7 @@ def gravity_field(state: State, params: Params, system: System) -> Array:
     with jax.named_scope("gravity"):
         if g.self_gravity and g.method == "fast":
             if state.gravity_plan is None:
-                raise ValueError(
+                raise InputError(
                     "Gravity(method='fast') needs state.gravity_plan: use Simulation.run or "
                     "Simulation.initialized(), which build it."
                 )
@@ -99,38 +105,18 @@ def accelerations(state: State, params: Params, system: System, vel, spin, time,
 
 def contact_forces(state: State, params: Params, system: System, vel, spin, time):
     """Contact + wall force and torque ``(N, 3)`` on every particle (torque about its centre)."""
-    pos_t, vel_t, spin_t = (V3.from_array(a, axis=1) for a in (state.pos, vel, spin))
+    particles = Particles.of(state, vel, spin)
     dt = params.dt
     with jax.named_scope("contacts"):
         f_p, t_p, h_p, n_p, ov_p = pair_forces(
-            system.model,
-            system.neighbors,
-            params.material,
-            dt,
-            pos_t,
-            vel_t,
-            spin_t,
-            state.radius,
-            state.contact_mass,
-            state.nbrs.lo,
-            state.nbrs.hi,
-            state.contacts.pairs,
-        )
+            system.model, system.neighbors, params.material, dt, particles,
+            state.nbrs.lo, state.nbrs.hi, state.contacts.pairs,
+        )  # fmt: skip
     with jax.named_scope("walls"):
         f_w, t_w, h_w, n_w, ov_w = wall_forces(
-            system.model,
-            params.walls,
-            time,
-            dt,
-            pos_t,
-            vel_t,
-            spin_t,
-            state.radius,
-            state.contact_mass,
-            state.nbrs.wall_p,
-            state.nbrs.wall_w,
-            state.contacts.walls,
-        )
+            system.model, params.walls, time, dt, particles,
+            state.nbrs.wall_p, state.nbrs.wall_w, state.contacts.walls,
+        )  # fmt: skip
     force = (f_p + f_w).stack(axis=1)
     torque = (t_p + t_w).stack(axis=1)
     diag = Diagnostics(
@@ -141,15 +127,22 @@ def contact_forces(state: State, params: Params, system: System, vel, spin, time
     return force, torque, Contacts(pairs=h_p, walls=h_w), diag
 
 
-def _neighbors_stage(state: State, pos, time, params: Params, system: System):
+def _neighbors_stage(state: State, moved, time, params: Params, system: System):
+    """The state at the drifted positions ``moved = (pos, pos_lo)``, lists rebuilt if due."""
+    pos, pos_lo = moved
     with jax.named_scope("neighbors"):
         wall_pos = params.walls.position(time)
-        rebuild = nb.needs_rebuild(pos, wall_pos, state.nbrs, system.neighbors)
+        speed = jnp.sqrt(jnp.max(jnp.sum(state.vel**2, axis=1)))
+        if params.walls.count:
+            wall_v = params.walls.velocity(time)
+            speed = speed + jnp.sqrt(jnp.max(jnp.sum(wall_v**2, axis=1)))
+        reach = speed * params.dt if system.model.onset == "resolved" else 0.0
+        rebuild = nb.needs_rebuild(pos, wall_pos, state.nbrs, system.neighbors, reach)
         keep = (state.nbrs, state.contacts)
         axis = system.ensemble_axis
         if axis is None:
             nbrs, contacts = jax.lax.cond(
-                rebuild, lambda: _rebuild(state, pos, wall_pos, params, system), lambda: keep
+                rebuild, lambda: _rebuild(state, pos, wall_pos, params, system, reach), lambda: keep
             )
         else:
             # Under vmap a batched predicate would turn the cond into a select that
@@ -158,11 +151,11 @@ def _neighbors_stage(state: State, pos, time, params: Params, system: System):
             anyone = jax.lax.psum(rebuild.astype(jnp.int32), axis) > 0
 
             def where_needed():
-                fresh = _rebuild(state, pos, wall_pos, params, system)
+                fresh = _rebuild(state, pos, wall_pos, params, system, reach)
                 return jax.tree.map(lambda a, b: jnp.where(rebuild, a, b), fresh, keep)
 
             nbrs, contacts = jax.lax.cond(anyone, where_needed, lambda: keep)
-    return dataclasses.replace(state, pos=pos, nbrs=nbrs, contacts=contacts)
+    return dataclasses.replace(state, pos=pos, pos_lo=pos_lo, nbrs=nbrs, contacts=contacts)
 
 
 def body_forces(state: State, params: Params, system: System, vel, spin, time, arm, field=None):
@@ -184,13 +177,13 @@ def _step_bodies(state: State, params: Params, system: System, field_step) -> St
     inv_m = 1.0 / b.mass[:, None]
     with jax.named_scope("kick_drift"):
         vel_half = b.vel + half * b.force * inv_m
-        com = b.com + dt * vel_half
+        com, com_lo = fp.add(b.com, b.com_lo, dt * vel_half)
         ang_half = momentum_of(b, b.quat, b.w_body) + half * b.torque
     with jax.named_scope("rotate"):
         quat, w_rot = rotate_bodies(
             b.quat,
             spin_from_momentum(b, b.quat, ang_half),
-            jnp.zeros_like(b.torque),
+            None,
             b.inertia,
             dt,
             system.rotation,
@@ -198,7 +191,7 @@ def _step_bodies(state: State, params: Params, system: System, field_step) -> St
     time = state.time + dt
     spin_pred = quat_rotate(quat, w_rot + spin_from_momentum(b, quat, half * b.torque))
     pos, v_pred, w_pred, arm = member_motion(
-        b, state.body, com, vel_half + half * b.force * inv_m, quat, spin_pred
+        b, state.body, com, vel_half + half * b.force * inv_m, quat, spin_pred, com_lo
     )
     moved = _neighbors_stage(state, pos, time, params, system)
     moved, field = field_step(moved)
@@ -209,7 +202,7 @@ def _step_bodies(state: State, params: Params, system: System, field_step) -> St
         vel = vel_half + half * force * inv_m
         w_body = spin_from_momentum(b, quat, momentum_of(b, quat, w_rot) + half * torque)
     bodies = dataclasses.replace(
-        b, com=com, vel=vel, quat=quat, w_body=w_body, force=force, torque=torque
+        b, com=com, com_lo=com_lo, vel=vel, quat=quat, w_body=w_body, force=force, torque=torque
     )
     _, v_i, w_i, _ = member_motion(b, state.body, com, vel, quat, quat_rotate(quat, w_body))
     return dataclasses.replace(
@@ -250,7 +243,7 @@ def _step(state: State, params: Params, system: System, inline: bool) -> State:
         with jax.named_scope("kick_drift"):
             vel_half = state.vel + half * state.acc
             spin_half = state.spin + half * state.ang_acc
-            pos = wrap_periodic(state.pos + dt * vel_half, system)
+            pos = wrap_periodic(*fp.add(state.pos, state.pos_lo, dt * vel_half), system)
             time = state.time + dt
         moved = _neighbors_stage(state, pos, time, params, system)
         moved, field = field_step(moved)
@@ -292,8 +285,9 @@ def step(state: State, params: Params, system: System) -> State:
     of the force; with ``Gravity(every=k > 1)`` advance with
     :func:`impulse_step` (``k`` steps at once) instead.
     """
+    system = resolved(system, params)
     if system.gravity is not None and system.gravity.every > 1:
-        raise ValueError(
+        raise InputError(
             f"Gravity(every={system.gravity.every}) kicks with the field every "
             f"{system.gravity.every} steps: advance with jaxdem.impulse_step (that many steps "
             "at once), jaxdem.advance or Simulation.run, not one step at a time."
@@ -339,6 +333,7 @@ def impulse_step(state: State, params: Params, system: System) -> State:
     new positions, half a kick. Point masses feel only gravity: they drift
     ``k dt`` at once. With ``every == 1`` this is plain :func:`step`.
     """
+    system = resolved(system, params)
     g = system.gravity
     if g is None or g.every == 1:
         return _step(state, params, system, inline=g is not None)

@@ -22,6 +22,8 @@ from typing import Any
 import h5py
 import numpy as np
 
+from ._errors import InputError
+
 _RESERVED = "_jaxdem_"  # prefix of root attributes used internally by the snapshot format
 _JSON_MARKER = _RESERVED + "json_attrs"  # JSON list of attr names stored as JSON strings
 _VERSION_ATTR, _IO_VERSION = _RESERVED + "io_version", 1
@@ -88,20 +90,20 @@ def write_snapshot(path: PathArg, arrays: Mapping[str, Any], attrs: Mapping | No
         if arr.dtype.kind in "OUT":
             raise TypeError(f"array {name!r}: dtype {arr.dtype} cannot be stored in a snapshot")
         if not name or any(part == "" for part in name.strip("/").split("/")):
-            raise ValueError(f"invalid dataset name {name!r}")
+            raise InputError(f"invalid dataset name {name!r}")
         prepared[name] = arr
     native: dict[str, Any] = {}
     json_names: list[str] = []
     for name, value in (attrs or {}).items():
         if name.startswith(_RESERVED):
-            raise ValueError(f"attribute names starting with {_RESERVED!r} are reserved: {name!r}")
+            raise InputError(f"attribute names starting with {_RESERVED!r} are reserved: {name!r}")
         if value is None or isinstance(value, dict | list | tuple):
             native[name] = json.dumps(value, sort_keys=True, default=_json_default)
             json_names.append(name)
         elif isinstance(value, str | bool | int | float | np.generic | np.ndarray):
             if isinstance(value, np.ndarray) and (value.ndim > 1 or value.dtype.kind in "OUT"):
                 msg = f"shape {value.shape} dtype {value.dtype}; use `arrays` for it"
-                raise ValueError(f"attribute {name!r}: not a scalar or 1-D numeric array ({msg})")
+                raise InputError(f"attribute {name!r}: not a scalar or 1-D numeric array ({msg})")
             native[name] = value
         else:
             raise TypeError(f"attribute {name!r}: unsupported type {type(value).__name__}")
@@ -133,6 +135,12 @@ def read_snapshot(path: PathArg) -> tuple[dict[str, np.ndarray], dict[str, Any]]
                 arrays[name] = np.asarray(obj[()])
 
         f.visititems(visit)
+    return arrays, read_snapshot_attrs(path)
+
+
+def read_snapshot_attrs(path: PathArg) -> dict[str, Any]:
+    """The attributes of a snapshot (as :func:`read_snapshot`), without reading its arrays."""
+    with h5py.File(path, "r") as f:
         raw = dict(f.attrs.items())
     json_names = set(json.loads(raw.get(_JSON_MARKER, "[]")))
     attrs: dict[str, Any] = {}
@@ -143,7 +151,22 @@ def read_snapshot(path: PathArg) -> tuple[dict[str, np.ndarray], dict[str, Any]]
             attrs[name] = json.loads(value)
         else:
             attrs[name] = value.item() if isinstance(value, np.generic) else value
-    return arrays, attrs
+    return attrs
+
+
+def remove_stale_temporaries(directory: PathArg) -> list[str]:
+    """Delete the temp files that interrupted atomic writes left in ``directory``.
+
+    Only ``.<jaxdem output name>.<hex>.tmp`` files (those :func:`_atomic_target`
+    creates) are removed; returns their names.
+    """
+    removed = []
+    for entry in Path(directory).iterdir():
+        m = _TMP_RE.match(entry.name)
+        if m and entry.is_file() and any(Path(m.group("name")).match(p) for p in _OUTPUT_PATTERNS):
+            entry.unlink()
+            removed.append(entry.name)
+    return removed
 
 
 def list_snapshots(directory: PathArg, pattern: str = "snap_*.h5") -> list[Path]:
@@ -209,7 +232,7 @@ def write_vtp(path: PathArg, positions: Any, point_data: Mapping | None = None) 
     """
     pos = np.asarray(positions)
     if pos.ndim != 2 or pos.shape[1] not in (2, 3):
-        raise ValueError(f"positions must have shape (N, 3) or (N, 2), got {pos.shape}")
+        raise InputError(f"positions must have shape (N, 3) or (N, 2), got {pos.shape}")
     if pos.dtype not in (np.float32, np.float64):
         pos = pos.astype(np.float64)
     if pos.shape[1] == 2:
@@ -224,7 +247,7 @@ def write_vtp(path: PathArg, positions: Any, point_data: Mapping | None = None) 
     for name, value in (point_data or {}).items():
         arr = np.asarray(value)
         if arr.ndim not in (1, 2) or arr.shape[0] != n:
-            raise ValueError(
+            raise InputError(
                 f"point_data {name!r}: expected shape ({n},) or ({n}, k), got {arr.shape}"
             )
         _data_array(pdata, name, arr, 1 if arr.ndim == 1 else arr.shape[1])

@@ -13,7 +13,10 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
+
+from ._errors import InputError
 
 __all__ = ["Material", "damping_coefficient", "damping_factor", "contact_duration"]
 
@@ -60,7 +63,9 @@ class Material(eqx.Module):
     ):
         self.k_n = k_n
         self.e_n = e_n
-        self.k_t = (2.0 / 7.0) * jnp.asarray(k_n) if k_t is None else k_t
+        if k_t is None:  # NumPy unless k_n is traced: a bad k_n is refused before any compile
+            k_t = (2.0 / 7.0) * (k_n if isinstance(k_n, jax.Array) else np.asarray(k_n, float))
+        self.k_t = k_t
         self.e_t = e_t
         self.mu_s = mu_s
         self.mu_r = mu_r
@@ -70,7 +75,7 @@ class Material(eqx.Module):
     def __check_init__(self):
         # Only concrete values can be checked; traced values pass through.
         for name in ("k_n", "k_t"):
-            _check(getattr(self, name), lambda v: v > 0, f"{name} must be > 0")
+            _check(getattr(self, name), lambda v: v > 0, f"{name} must be finite and > 0 [N/m]")
         for name in ("e_n", "e_t"):
             _check(
                 getattr(self, name),
@@ -78,14 +83,15 @@ class Material(eqx.Module):
                 f"{name} must lie in (0, 1]; use e=1 for no damping",
             )
         for name in ("mu_s", "mu_r", "mu_t", "beta"):
-            _check(getattr(self, name), lambda v: v >= 0, f"{name} must be >= 0")
+            _check(getattr(self, name), lambda v: v >= 0, f"{name} must be finite and >= 0")
 
 
 def _check(value, predicate, message):
     if isinstance(value, jax.core.Tracer):  # traced under jit/vmap/grad: cannot check
         return
-    if not bool(jnp.all(predicate(value))):
-        raise ValueError(f"Material: {message} (got {value}).")
+    v = np.asarray(value)  # NumPy: checking compiles nothing
+    if not (np.all(np.isfinite(v)) and np.all(predicate(v))):
+        raise InputError(f"Material: {message} (got {value}).")
 
 
 def damping_factor(e):

@@ -42,6 +42,7 @@ from jax import Array
 
 from . import _vec as V
 from ._contact import ContactHistory
+from ._errors import InputError
 from ._vec import V3
 
 __all__ = ["NeighborConfig", "NeighborList", "build", "needs_rebuild", "remap_history"]
@@ -57,7 +58,8 @@ class NeighborConfig(eqx.Module):
         pair_capacity: length ``P`` of the pair list.
         wall_capacity: length ``Q`` of the particle-wall list.
         skin: Verlet skin [m]; the list is rebuilt when a particle has moved
-            more than ``skin / 2`` since the last build.
+            more than ``skin / 2`` since the last build (less one step's
+            travel, see :func:`needs_rebuild`).
         cell_size: cell side [m], at least ``2 max(radius) + skin``.
         cell_capacity: most particles per cell (``"cell"`` backend).
         table_size: hash-table size, a power of two (``"cell"`` backend).
@@ -78,13 +80,13 @@ class NeighborConfig(eqx.Module):
 
     def __check_init__(self):
         if self.backend not in ("cell", "brute", "jaxmd"):
-            raise ValueError(
+            raise InputError(
                 f"unknown neighbour backend {self.backend!r}; choose 'cell', 'brute' or 'jaxmd'."
             )
         if self.periodic_box is not None:
             small = [b for b in self.periodic_box if b < 3 * self.cell_size]
             if small and self.backend == "cell":
-                raise ValueError(
+                raise InputError(
                     f"periodic box {self.periodic_box} is smaller than 3 cells of "
                     f"{self.cell_size:g} m along some axis; use backend='brute' or a larger box."
                 )
@@ -140,10 +142,19 @@ def displacement(a, b, cfg: NeighborConfig):
     return d - box * jnp.round(d / box)
 
 
-def needs_rebuild(pos: Array, wall_pos: Array, nbrs: NeighborList, cfg: NeighborConfig) -> Array:
-    """True when a particle or a wall moved more than half the skin since the last build."""
+def needs_rebuild(
+    pos: Array, wall_pos: Array, nbrs: NeighborList, cfg: NeighborConfig, reach=0.0
+) -> Array:
+    """True when a particle or a wall moved more than ``(skin - reach) / 2`` since the build.
+
+    ``reach`` [m] is how far ahead of touching a pair must already be listed:
+    the contact law acts from half a step's normal travel before contact
+    (``ContactModel.onset="resolved"``), so the step passes ``dt`` times the
+    largest particle speed plus the largest wall speed. Every pair (and
+    particle-wall pair) missing from the lists is then farther apart than that.
+    """
     d = displacement(pos.T, nbrs.ref_pos.T, cfg)
-    limit = (0.5 * cfg.skin) ** 2
+    limit = jnp.maximum(0.5 * (cfg.skin - reach), 0.0) ** 2
     moved = jnp.max(jnp.sum(d * d, axis=0)) > limit
     if wall_pos.shape[0]:
         moved = moved | (jnp.max(jnp.sum((wall_pos - nbrs.ref_wall) ** 2, axis=1)) > limit)
@@ -167,13 +178,13 @@ def _compact(cand, mask, n, capacity):
     return idx.reshape(capacity, n), jnp.max(count, initial=0)
 
 
-def _pair_mask(pos_t, radius, body, cand, cfg):
+def _pair_mask(pos_t, radius, body, cand, cfg, margin):
     """Which candidates ``cand`` (C, N) are neighbours ``j > p`` of their column's particle."""
     n = radius.shape[0]
     safe = jnp.minimum(cand, n - 1)
     p = V3(*(c[None, :] for c in pos_t))
     d = displacement(V3(*(c[safe] for c in pos_t)), p, cfg)
-    reach = radius[None, :] + radius[safe] + cfg.skin
+    reach = radius[None, :] + radius[safe] + margin
     own = jnp.arange(n)[None, :]
     return (cand < n) & (cand > own) & (body[safe] != body[None, :]) & (V.norm_sq(d) < reach**2)
 
@@ -239,7 +250,7 @@ def _flatten_pairs(idx, capacity):
     return lo, hi, slot_pair.astype(jnp.int32), jnp.sum(valid)
 
 
-def _wall_candidates(pos, radius, wall_pos, wall_normal, cfg):
+def _wall_candidates(pos, radius, wall_pos, wall_normal, cfg, margin):
     """Particle-wall pairs within ``s_p + skin`` of the plane, sorted by (p, w)."""
     n, w = pos.shape[0], wall_pos.shape[0]
     q = cfg.wall_capacity
@@ -248,7 +259,7 @@ def _wall_candidates(pos, radius, wall_pos, wall_normal, cfg):
         return empty, jnp.zeros((q,), jnp.int32), jnp.asarray(0, jnp.int32)
     dist = jnp.einsum("nk,wk->nw", pos, wall_normal) - jnp.sum(wall_pos * wall_normal, axis=1)
     r = radius[:, None]
-    near = (dist < r + cfg.skin) & (dist > -r - cfg.skin)  # (N, W), p-major
+    near = (dist < r + margin) & (dist > -r - margin)  # (N, W), p-major
     flat = near.reshape(-1)
     rank = jnp.cumsum(flat) - 1
     target = jnp.where(flat, rank, q)
@@ -267,11 +278,13 @@ def build(
     wall_pos: Array | None = None,
     wall_normal: Array | None = None,
     n_builds=0,
+    reach=0.0,
 ) -> NeighborList:
     """Build the neighbour lists from scratch at positions ``pos`` ``(N, 3)``.
 
     ``wall_pos`` and ``wall_normal`` ``(W, 3)`` are the walls' current points
-    and normals (none if omitted).
+    and normals (none if omitted). ``reach`` [m] widens the lists beyond the
+    skin when one step's travel exceeds it (see :func:`needs_rebuild`).
     """
     n = pos.shape[0]
     if wall_pos is None:
@@ -287,10 +300,13 @@ def build(
         from ._neighbors_jaxmd import candidates_jaxmd
 
         cand, occupancy, cell_overflow = candidates_jaxmd(pos, radius, cfg)
-    mask = _pair_mask(pos_t, radius, body, cand, cfg)
+    # Pairs within the skin, or within ``reach`` (one step's travel) if that is
+    # larger: the contact law acts from half a step's travel before contact.
+    margin = jnp.maximum(cfg.skin, reach)
+    mask = _pair_mask(pos_t, radius, body, cand, cfg, margin)
     idx, max_count = _compact(cand, mask, n, cfg.capacity)
     lo, hi, _, n_pairs = _flatten_pairs(idx, cfg.pair_capacity)
-    wall_p, wall_w, n_wall = _wall_candidates(pos, radius, wall_pos, wall_normal, cfg)
+    wall_p, wall_w, n_wall = _wall_candidates(pos, radius, wall_pos, wall_normal, cfg, margin)
     overflow = (
         cell_overflow
         | (max_count > cfg.capacity)
@@ -361,7 +377,7 @@ def resize(nbrs: NeighborList, pairs: ContactHistory, walls: ContactHistory, cfg
     def grow(a, size, fill, axis=0):
         pad = size - a.shape[axis]
         if pad < 0:
-            raise ValueError("resize only grows neighbour capacities")
+            raise InputError("resize only grows neighbour capacities")
         widths = [(0, 0)] * a.ndim
         widths[axis] = (0, pad)
         return jnp.pad(a, widths, constant_values=fill)

@@ -49,6 +49,8 @@ import numpy as np
 from jax import Array
 from jax_md import partition, space
 
+from ._errors import InputError
+
 __all__ = ["candidates_jaxmd", "grid_for"]
 
 # jax-md's pre-filter keeps pairs closer than cutoff; the exact per-pair test
@@ -63,12 +65,12 @@ def grid_for(cfg) -> tuple[np.ndarray, bool]:
     """Static grid ``box`` (``(1, 3)`` side lengths [m]) and whether it is periodic."""
     cell = float(cfg.cell_size)
     if not cell > 0:
-        raise ValueError(f"jaxmd neighbour backend: cell_size must be > 0, got {cell}.")
+        raise InputError(f"jaxmd neighbour backend: cell_size must be > 0, got {cell}.")
     if cfg.periodic_box is not None:
         box = np.asarray(cfg.periodic_box, np.float64)
         cells = np.floor(box / cell)
         if np.any(cells < 3):
-            raise ValueError(
+            raise InputError(
                 f"periodic box {tuple(cfg.periodic_box)} is smaller than 3 cells of "
                 f"{cell:g} m (2 max radius + skin) along some axis: jax-md would fall back "
                 "to all N^2 pairs. Use neighbor_backend='brute' or a larger box."

@@ -18,6 +18,7 @@ import numpy as np
 
 from . import _io
 from ._checkpoint import load_simulation, save_simulation
+from ._errors import OutputError
 
 __all__ = ["Output", "resume"]
 
@@ -39,6 +40,8 @@ class Output:
         if resume:
             if not self.directory.is_dir():
                 raise FileNotFoundError(f"cannot resume: {self.directory} does not exist.")
+            # A run killed while writing leaves its temp file: ours, so it goes.
+            _io.remove_stale_temporaries(self.directory)
         else:
             _io.prepare_output_dir(self.directory, overwrite=overwrite)
         self.vtk = vtk
@@ -55,7 +58,24 @@ class Output:
         return frames
 
     def write(self, sim) -> Path:
-        """Write the snapshot (and frame) for the simulation's current step."""
+        """Write the snapshot (and frame) for the simulation's current step.
+
+        Raises :class:`jaxdem.OutputError` if the disk is full or the folder is
+        not writable; every file written before stays intact (the writes are
+        atomic) and the run can be resumed from the latest snapshot.
+        """
+        try:
+            return self._write(sim)
+        except OSError as err:
+            latest = self.latest()
+            raise OutputError(
+                f"writing step {int(sim.state.step_count)} to {self.directory} failed: {err}. "
+                f"Nothing written before is lost; the latest complete snapshot is {latest}. "
+                f"Free space (or fix the folder's permissions) and continue with "
+                f"--resume {self.directory} (jaxdem.resume)."
+            ) from err
+
+    def _write(self, sim) -> Path:
         st = sim.state
         step = int(st.step_count)
         if self.vtk:

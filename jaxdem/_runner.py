@@ -10,13 +10,16 @@ import functools
 import warnings
 from collections.abc import Callable
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._errors import OverlapError, OverlapWarning, SimulationError
+from ._errors import InputError, NonFiniteError, OverlapError, OverlapWarning
+from ._faults import describe_nonfinite, first_nonfinite_step
 from ._integrate import impulse_step
 from ._simulation import Simulation, grow, resize_state
+from ._system import resolved
 
 __all__ = ["run", "advance", "trajectory"]
 
@@ -32,7 +35,7 @@ def _every(system) -> int:
 def _check_multiple(n_steps: int, system, what: str = "n_steps") -> None:
     k = _every(system)
     if n_steps % k:
-        raise ValueError(
+        raise InputError(
             f"{what} ({n_steps}) must be a multiple of Gravity(every={k}): the field kicks "
             f"every {k} steps."
         )
@@ -87,7 +90,7 @@ def _segment(n_records: int, checkpoint) -> int:
     if checkpoint is True:
         return max(1, int(round(n_records**0.5)))
     if int(checkpoint) < 1:
-        raise ValueError(f"checkpoint must be True/False or a positive count, got {checkpoint}.")
+        raise InputError(f"checkpoint must be True/False or a positive count, got {checkpoint}.")
     return int(checkpoint)
 
 
@@ -97,9 +100,37 @@ def _unit_segment(n_steps: int, k: int, checkpoint) -> int:
     return _segment(n_steps // k, per_segment)
 
 
-@functools.partial(jax.jit, static_argnames=("n_steps", "every", "observe", "segment"))
-def _evolve_jit(state, params, system, n_steps, every=None, observe=None, segment=0):
-    return _evolve(state, params, system, n_steps, every=every, observe=observe, segment=segment)
+OVERFLOW_MESSAGE = (
+    "a neighbour list overflowed during the run, so contacts were dropped and the result "
+    "is wrong. Size the lists first (Simulation.run grows them by itself; or "
+    "sim.rebuild_neighbors(headroom=2)), or pass throw=False and check "
+    "state.nbrs.overflow yourself."
+)
+NONFINITE_MESSAGE = (
+    "the state became NaN or infinite during the run. Simulation.run names the step, "
+    "particles and force; the usual causes are a dt above the stability limit or a "
+    "parameter set to NaN. Pass throw=False to get the state anyway."
+)
+
+
+def checked(state):
+    """``state``, raising at run time if its lists overflowed or it is not finite.
+
+    ``equinox.error_if`` under ``jit``, ``vmap`` and ``grad`` (any member of a
+    batch). It costs one reduction over the final positions and velocities and a
+    host check after the compiled call; derivatives are unchanged.
+    """
+    state = eqx.error_if(state, state.nbrs.overflow, OVERFLOW_MESSAGE)
+    finite = jnp.all(jnp.isfinite(state.pos)) & jnp.all(jnp.isfinite(state.vel))
+    return eqx.error_if(state, ~finite, NONFINITE_MESSAGE)
+
+
+@functools.partial(jax.jit, static_argnames=("n_steps", "every", "observe", "segment", "throw"))
+def _evolve_jit(state, params, system, n_steps, every=None, observe=None, segment=0, throw=True):
+    state, obs = _evolve(
+        state, params, system, n_steps, every=every, observe=observe, segment=segment
+    )
+    return (checked(state) if throw else state), obs
 
 
 _SPECIALIZED: collections.OrderedDict = collections.OrderedDict()
@@ -123,6 +154,7 @@ def _specialized(sim: Simulation, n_steps: int):
     :func:`advance` keeps the parameters traced, for ``grad``, ``vmap`` and
     sweeps.
     """
+    sim = dataclasses.replace(sim, system=resolved(sim.system, sim.params))
     key = (sim.system, n_steps, _params_key(sim.params))
     fn = _SPECIALIZED.get(key)
     if fn is None:
@@ -139,43 +171,56 @@ def _specialized(sim: Simulation, n_steps: int):
     return fn
 
 
-def advance(sim: Simulation, n_steps: int, *, checkpoint=False) -> Simulation:
-    """``n_steps`` steps in one compiled scan, *without* overflow handling.
+def advance(sim: Simulation, n_steps: int, *, checkpoint=False, throw: bool = True) -> Simulation:
+    """``n_steps`` steps in one compiled scan, with fixed neighbour capacities.
 
-    Pure and differentiable (``jax.grad``, ``jax.vmap``); the caller must
-    check ``state.nbrs.overflow``. With ``Gravity(every=k)``, ``n_steps``
-    must be a multiple of ``k``.
+    Pure and differentiable (``jax.grad``, ``jax.vmap``). With
+    ``Gravity(every=k)``, ``n_steps`` must be a multiple of ``k``.
 
     ``checkpoint`` bounds the memory of reverse-mode gradients: ``True``
     splits the run into about ``sqrt(n)`` segments of ``sqrt(n)`` steps under
     ``jax.checkpoint`` (memory grows as ``sqrt(n_steps)``, one extra forward
     pass of time); an integer gives the steps per segment. It does not change
     the result.
+
+    ``throw`` (default ``True``, as diffrax's ``diffeqsolve``): raise a
+    runtime error (``equinox.error_if``) if a neighbour list overflowed, which
+    would have dropped contacts, or if the state is no longer finite. The check
+    costs one reduction over the final state; ``throw=False`` skips it, and the
+    caller reads ``state.nbrs.overflow``. Unlike :func:`run`, ``advance`` does
+    not grow the lists: size them first (``sim.rebuild_neighbors(headroom=...)``).
     """
     _check_multiple(n_steps, sim.system)
     k = _every(sim.system)
     seg = _unit_segment(n_steps, k, checkpoint)
     every = k if seg else None
-    state = _evolve_jit(sim.state, sim.params, sim.system, n_steps, every=every, segment=seg)[0]
+    system = resolved(sim.system, sim.params)
+    state = _evolve_jit(
+        sim.state, sim.params, system, n_steps, every=every, segment=seg, throw=throw
+    )[0]
     return dataclasses.replace(sim, state=state)
 
 
-def trajectory(sim: Simulation, n_steps: int, observe, *, every: int = 1, checkpoint=False):
+def trajectory(
+    sim: Simulation, n_steps: int, observe, *, every: int = 1, checkpoint=False, throw=True
+):
     """``n_steps`` steps, returning ``(sim, observations)``; pure and differentiable.
 
     ``observe(state)`` (any pytree of arrays) is taken after every ``every``
     steps and stacked along a new leading axis (``n_steps // every``
     entries). Pass a named function, not a new lambda each call: it is part
-    of the compiled program's key. ``checkpoint`` as in :func:`advance`,
-    counted in records. No overflow handling: check ``state.nbrs.overflow``.
+    of the compiled program's key. ``checkpoint`` and ``throw`` as in
+    :func:`advance` (``throw`` checks the final state).
     """
     if every < 1 or n_steps % every:
-        raise ValueError(f"n_steps ({n_steps}) must be a positive multiple of every ({every}).")
+        raise InputError(f"n_steps ({n_steps}) must be a positive multiple of every ({every}).")
     _check_multiple(every, sim.system, "every")
     seg = _segment(n_steps // every, checkpoint)
+    system = resolved(sim.system, sim.params)
     state, obs = _evolve_jit(
-        sim.state, sim.params, sim.system, n_steps, every=every, observe=observe, segment=seg
-    )
+        sim.state, sim.params, system, n_steps, every=every, observe=observe, segment=seg,
+        throw=throw,
+    )  # fmt: skip
     return dataclasses.replace(sim, state=state), obs
 
 
@@ -207,14 +252,14 @@ def run(
     """
     n_steps = int(n_steps)
     if n_steps < 0:
-        raise ValueError(f"n_steps must be >= 0, got {n_steps}.")
+        raise InputError(f"n_steps must be >= 0, got {n_steps}.")
     if save_every is not None and save_every <= 0:
-        raise ValueError(f"save_every must be a positive number of steps, got {save_every}.")
+        raise InputError(f"save_every must be a positive number of steps, got {save_every}.")
     k = _every(sim.system)
     _check_multiple(n_steps, sim.system)
     chunk = int(chunk or save_every or min(max(n_steps, 1), k * max(1000 // k, 1)))
     if save_every is not None and save_every % chunk:
-        raise ValueError(f"save_every ({save_every}) must be a multiple of chunk ({chunk}).")
+        raise InputError(f"save_every ({save_every}) must be a multiple of chunk ({chunk}).")
     _check_multiple(chunk, sim.system, "chunk")
     bar = _progress(n_steps, progress)
     warned = False
@@ -232,11 +277,8 @@ def run(
             sim = new
             done += k
             ratio = float(sim.state.diagnostics.max_overlap)
-            if not np.isfinite(np.asarray(sim.state.pos)).all():
-                raise SimulationError(
-                    f"the state became non-finite by step {int(sim.state.step_count)}; "
-                    "reduce dt or check the parameters (jaxdem.suggest_parameters)."
-                )
+            if not _finite(sim.state):
+                raise _nonfinite_error(start, k, writer)
             if ratio > OVERLAP_FATAL:
                 raise OverlapError(
                     f"overlap reached {100 * ratio:.1f}% of the smaller radius by step "
@@ -258,12 +300,40 @@ def run(
             if at_save or done == n_steps:
                 if writer is not None and (at_save or save_every is None):
                     writer.write(sim)
+                    # A resume starts here without the tree's plan: rebuild it now too.
+                    sim = sim.with_gravity_plan(rebuild=True)
             if callback is not None and (at_save or save_every is None or done == n_steps):
                 callback(sim)
     finally:
         if bar is not None:
             bar.close()
     return sim
+
+
+def _finite(state) -> bool:
+    return all(bool(np.isfinite(np.asarray(a)).all()) for a in (state.pos, state.vel, state.spin))
+
+
+def _nonfinite_error(start: Simulation, n_steps: int, writer) -> NonFiniteError:
+    """The error for a chunk that ended non-finite, naming its first bad step.
+
+    The chunk is replayed from ``start`` one step at a time to find it; the error
+    carries the last finite simulation as ``error.simulation``.
+    """
+    good, bad = first_nonfinite_step(start, n_steps // _every(start.system))
+    if bad is None:  # did not reproduce step by step (XLA fused the chunk differently)
+        detail = f"the state became non-finite between steps {int(start.state.step_count)} " \
+                 f"and {int(start.state.step_count) + n_steps}"  # fmt: skip
+    else:
+        detail = describe_nonfinite(good, bad)
+    latest = writer.latest() if writer is not None and hasattr(writer, "latest") else None
+    kept = f" The last snapshot written, {latest}, is from before it." if latest else ""
+    err = NonFiniteError(
+        f"{detail}. Reduce dt or check the parameters (jaxdem.check_parameters, "
+        f"jaxdem.suggest_parameters).{kept} The last finite state is error.simulation."
+    )
+    err.simulation = good
+    return err
 
 
 def _reset_overlap(sim: Simulation) -> Simulation:

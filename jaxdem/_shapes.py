@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._errors import InputError
+
 
 def _inertia(d: np.ndarray, s: np.ndarray, m: np.ndarray) -> np.ndarray:
     """Inertia tensor (3, 3) of spheres (masses m (M,), radii s (M,)) at offsets d (M, 3)."""
@@ -81,7 +83,7 @@ class Shape:
     def scaled(self, size: float) -> Shape:
         """Return the shape with offsets and radii multiplied by ``size`` (> 0)."""
         if not (np.isfinite(size) and size > 0):
-            raise ValueError(f"size must be finite and > 0, got {size!r}")
+            raise InputError(f"size must be finite and > 0, got {size!r}")
         return Shape(self.offsets * size, self.radii * size, self.name)
 
     def masses(self, density: float = 1.0) -> np.ndarray:
@@ -101,7 +103,7 @@ class Shape:
             (M_total [kg], I (3, 3) [kg m^2], principal moments (3,) ascending [kg m^2]).
         """
         if density is not None and masses is not None:
-            raise ValueError("give density or masses, not both")
+            raise InputError("give density or masses, not both")
         if masses is None:
             m = self.masses(1.0 if density is None else float(density))
         else:
@@ -116,13 +118,36 @@ class Shape:
 
         Args:
             position: (..., 3) COM position(s).
-            quaternion: (..., 4) unit quaternion(s) (w, x, y, z), body -> space.
+            quaternion: (..., 4) unit quaternion(s) (w, x, y, z), body -> space;
+                normalised if within 1e-4 of unit length, refused otherwise
+                (a non-unit quaternion would stretch the shape).
         Returns:
             (..., M, 3) member centres.
         """
         pos = np.asarray(position, dtype=np.float64)
-        q = np.asarray(quaternion, dtype=np.float64)
+        q = unit_quaternions(quaternion)
+        if pos.shape[-1:] != (3,):
+            raise InputError(f"Shape.place: position must end in 3 coordinates, got {pos.shape}.")
         return rotate(q[..., None, :], self.offsets) + pos[..., None, :]
+
+
+QUATERNION_TOLERANCE = 1e-4
+
+
+def unit_quaternions(quaternion) -> np.ndarray:
+    """``(..., 4)`` quaternions normalised, refusing any farther than 1e-4 from unit length."""
+    q = np.asarray(quaternion, dtype=np.float64)
+    if q.shape[-1:] != (4,):
+        raise InputError(f"quaternions must end in 4 components (w, x, y, z), got {q.shape}.")
+    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    if not np.all(np.isfinite(q)) or np.any(np.abs(norm - 1.0) > QUATERNION_TOLERANCE):
+        bad = np.flatnonzero(~(np.abs(norm - 1.0) <= QUATERNION_TOLERANCE))[0]
+        raise InputError(
+            f"quaternion {q.reshape(-1, 4)[bad].tolist()} has length "
+            f"{norm.reshape(-1)[bad]:.6g}, not 1: it would stretch the shape. Normalise it "
+            "(q / np.linalg.norm(q)) or use jaxdem's random_quaternions."
+        )
+    return q / norm
 
 
 def rotate(q, v) -> np.ndarray:
@@ -156,16 +181,16 @@ def custom(offsets, radii, name: str = "custom") -> Shape:
     """
     off = np.asarray(offsets, dtype=np.float64)
     if off.ndim != 2 or off.shape[1] != 3 or off.shape[0] < 1:
-        raise ValueError(f"offsets must have shape (M, 3) with M >= 1, got {off.shape}")
+        raise InputError(f"offsets must have shape (M, 3) with M >= 1, got {off.shape}")
     rad = np.asarray(radii, dtype=np.float64)
     if rad.ndim == 0:
         rad = np.full(off.shape[0], float(rad))
     if rad.shape != (off.shape[0],):
-        raise ValueError(f"radii must have shape ({off.shape[0]},), got {rad.shape}")
+        raise InputError(f"radii must have shape ({off.shape[0]},), got {rad.shape}")
     if not (np.all(np.isfinite(off)) and np.all(np.isfinite(rad))):
-        raise ValueError("offsets and radii must be finite")
+        raise InputError("offsets and radii must be finite")
     if np.any(rad <= 0):
-        raise ValueError("radii must be > 0")
+        raise InputError("radii must be > 0")
     return Shape(_principal(off, rad), rad, name)
 
 
@@ -225,7 +250,7 @@ def _pack_ellipsoid(
     """
     inner = semi_axes - radius
     if np.any(inner <= 0):
-        raise ValueError("ellipsoidal hull is too small for the member radius")
+        raise InputError("ellipsoidal hull is too small for the member radius")
 
     def sample(k):
         p = rng.normal(size=(k, 3))
@@ -277,7 +302,7 @@ def irregular(
     """
     ax = np.asarray(axes, dtype=np.float64)
     if n < 1 or ax.shape != (3,) or np.any(ax <= 0):
-        raise ValueError(f"need n >= 1 and three positive axes, got n={n}, axes={axes!r}")
+        raise InputError(f"need n >= 1 and three positive axes, got n={n}, axes={axes!r}")
     c = radius * (n / (packing * np.prod(ax))) ** (1.0 / 3.0)
     pts = _pack_ellipsoid(n, radius, c * ax, np.random.default_rng(seed), tol)
     return custom(pts, radius, "irregular")
@@ -300,5 +325,5 @@ def get_shape(name: str, **kw) -> Shape:
         ctor = SHAPES[str(name).lower()]
     except KeyError:
         valid = ", ".join(sorted(SHAPES))
-        raise ValueError(f"unknown shape {name!r}; valid shapes: {valid}") from None
+        raise InputError(f"unknown shape {name!r}; valid shapes: {valid}") from None
     return ctor(**kw)

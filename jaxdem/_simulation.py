@@ -16,10 +16,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _checks as checks
 from . import _neighbors as nb
 from ._bodies import bodies_from_members, member_motion
 from ._contact import ContactModel
-from ._errors import JaxdemWarning
+from ._errors import InputError, JaxdemWarning
 from ._gravity import G_SI, Gravity, PointMasses, build_gravity_plan, point_mass_accelerations
 from ._gravity_fast import needs_rebuild
 from ._integrate import (
@@ -34,7 +35,7 @@ from ._material import Material
 from ._neighbors import NeighborConfig
 from ._rigid import RotationSolver, quat_rotate
 from ._state import Diagnostics, State
-from ._system import Params, System
+from ._system import Params, System, resolved
 from ._walls import Walls, no_walls
 
 __all__ = ["Simulation", "make_state"]
@@ -47,13 +48,158 @@ HEADROOM = 1.3
 PAIR_HEADROOM = 1.1
 
 
-def _vec3(name, value, n, dtype):
-    if value is None:
-        return np.zeros((n, 3), dtype)
-    arr = np.asarray(value, dtype)
-    if arr.shape != (n, 3):
-        raise ValueError(f"{name} must have shape ({n}, 3) like positions, got {arr.shape}.")
+def _float_dtype(dtype) -> np.dtype:
+    """The float dtype asked for, refused when JAX cannot hold it (float64 without x64)."""
+    default = np.dtype(jnp.result_type(float))
+    if dtype is None:
+        return default
+    try:
+        dt = np.dtype(dtype)
+    except TypeError:
+        raise InputError(f"dtype={dtype!r} is not a dtype; use 'float32' or 'float64'.") from None
+    if dt not in (np.float32, np.float64):
+        raise InputError(f"dtype={dt} is not supported; use 'float32' or 'float64'.")
+    if dt == np.float64 and default != np.float64:
+        raise InputError(
+            "dtype=float64 needs JAX's 64-bit mode, which is off: call "
+            "jax.config.update('jax_enable_x64', True) before creating the simulation "
+            "(the jaxdem command does this for --dtype float64)."
+        )
+    return dt
+
+
+def _finite(name: str, arr: np.ndarray) -> np.ndarray:
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0].tolist()
+        raise InputError(f"{name} contains NaN or inf (first at index {bad}); give finite values.")
     return arr
+
+
+def per_particle(name: str, value, n: int, dtype, *, vector: bool = False) -> np.ndarray:
+    """``value`` as an ``(N,)`` (or ``(N, 3)``) array; a scalar (or 3-vector) is broadcast.
+
+    Raises :class:`InputError` naming ``name``, the shape given and the one expected.
+    """
+    try:
+        arr = np.asarray(value, dtype)
+    except (TypeError, ValueError):
+        raise InputError(
+            f"{name} must be numbers, got {type(value).__name__} {value!r:.60}."
+        ) from None
+    shape = (n, 3) if vector else (n,)
+    allowed = [(), (3,), shape] if vector else [(), shape]
+    if arr.shape not in allowed:
+        what = f"({n}, 3): one 3-vector per particle" if vector else f"({n},): one per particle"
+        raise InputError(
+            f"{name} has shape {arr.shape}, expected {what} (or a single value for all), "
+            f"like positions ({n}, 3)."
+        )
+    return _finite(name, np.broadcast_to(arr, shape).copy())
+
+
+def _positive(name: str, arr: np.ndarray, fix: str) -> np.ndarray:
+    if not np.all(arr > 0):
+        i = int(np.argmax(~(arr > 0)))
+        raise InputError(
+            f"{name} must be > 0 everywhere, got {arr.reshape(-1)[i]!r} at index {i}; {fix}."
+        )
+    return arr
+
+
+def _body_ids(body_ids, n: int) -> np.ndarray:
+    if body_ids is None:
+        return np.arange(n, dtype=np.int32)
+    raw = np.asarray(body_ids)
+    if raw.shape != (n,):
+        raise InputError(
+            f"body_ids has shape {raw.shape}, expected ({n},): one body id per particle."
+        )
+    if raw.dtype.kind not in "iub" and not (raw.dtype.kind == "f" and np.all(raw == np.round(raw))):
+        raise InputError(f"body_ids must be integers, got dtype {raw.dtype}.")
+    body = raw.astype(np.int64)
+    b = int(body.max()) + 1 if n else 0
+    used = np.bincount(body[body >= 0], minlength=b) if np.all(body >= 0) else None
+    if used is None or np.any(used == 0):
+        missing = "negative ids" if used is None else f"id {int(np.argmax(used == 0))} unused"
+        raise InputError(
+            f"body_ids must be the integers 0 .. B-1, each used at least once ({missing}); "
+            "renumber them, e.g. with np.unique(body_ids, return_inverse=True)[1]."
+        )
+    return body.astype(np.int32)
+
+
+def split_positions(pos64: np.ndarray, dtype) -> tuple[np.ndarray, np.ndarray]:
+    """``(hi, lo)`` in ``dtype`` with ``hi + lo`` equal to ``pos64`` to ``dtype``'s eps squared."""
+    hi = pos64.astype(dtype)
+    lo = (pos64 - hi.astype(np.float64)).astype(dtype)
+    return hi, lo
+
+
+@dataclasses.dataclass(frozen=True)
+class ParticleArrays:
+    """Validated per-particle inputs in NumPy (float64 except velocities and spins)."""
+
+    pos: np.ndarray
+    radius: np.ndarray
+    mass: np.ndarray
+    vel: np.ndarray
+    spin: np.ndarray
+    body: np.ndarray
+    dtype: np.dtype
+
+    @property
+    def n(self) -> int:
+        return self.pos.shape[0]
+
+    def contact_mass(self) -> np.ndarray:
+        """Mass of each particle's body (its own for a free sphere) [kg]."""
+        body_mass = np.bincount(self.body, self.mass)
+        return body_mass[self.body]
+
+
+def particle_arrays(
+    positions, radii, *, masses=None, density=None, velocities=None, spins=None, body_ids=None,
+    dtype=None,
+) -> ParticleArrays:  # fmt: skip
+    """Check and convert the per-particle arguments of :func:`make_state` (NumPy only).
+
+    Raises:
+        InputError: an argument of the wrong shape, non-finite, or out of range
+            (the message names it, the value and the fix).
+    """
+    dtype = _float_dtype(dtype)
+    try:
+        pos64 = np.asarray(positions, np.float64)
+    except (TypeError, ValueError):
+        raise InputError(
+            f"positions must be an (N, 3) array of numbers, got {type(positions).__name__}."
+        ) from None
+    if pos64.ndim != 2 or pos64.shape[1] != 3 or pos64.shape[0] == 0:
+        raise InputError(
+            f"positions must have shape (N, 3) with N >= 1, got {pos64.shape}"
+            + ("; an empty system has nothing to simulate." if pos64.size == 0 else ".")
+        )
+    n = pos64.shape[0]
+    _finite("positions", pos64)
+    radius = _positive(
+        "radii", per_particle("radii", radii, n, np.float64), "every sphere needs a radius"
+    )
+    if (masses is None) == (density is None):
+        raise InputError("give exactly one of masses= (kg) or density= (kg/m^3).")
+    if masses is None:
+        rho = _positive("density", per_particle("density", density, n, np.float64),
+                        "give a density in kg/m^3")  # fmt: skip
+        mass = (4.0 / 3.0) * math.pi * rho * radius**3
+    else:
+        mass = _positive(
+            "masses", per_particle("masses", masses, n, np.float64), "give masses in kg"
+        )
+    vel = per_particle(
+        "velocities", 0.0 if velocities is None else velocities, n, dtype, vector=True
+    )
+    spin = per_particle("spins", 0.0 if spins is None else spins, n, dtype, vector=True)
+    body = _body_ids(body_ids, n)
+    return ParticleArrays(pos64, radius, mass, vel, spin, body, dtype)
 
 
 def make_state(
@@ -77,39 +223,40 @@ def make_state(
         velocities, spins: ``(N, 3)``, default zero.
         body_ids: ``(N,)`` int body ids (default: every sphere its own body).
         dtype: float dtype (default: JAX's default float, float32 unless x64).
+
+    Positions are kept as a float pair ``pos + pos_lo`` (see :class:`State`),
+    split here from the float64 values given.
+
+    Raises:
+        InputError: an argument of the wrong shape, non-finite, or out of range
+            (the message names it, the value and the fix).
     """
-    dtype = np.dtype(dtype or jnp.result_type(float))
-    pos = np.asarray(positions, dtype)
-    if pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] == 0:
-        raise ValueError(f"positions must have shape (N, 3) with N >= 1, got {pos.shape}.")
-    n = pos.shape[0]
-    if not np.all(np.isfinite(pos)):
-        raise ValueError("positions contain NaN or inf.")
-    radius = np.broadcast_to(np.asarray(radii, dtype), (n,)).copy()
-    if not np.all(radius > 0):
-        raise ValueError("every radius must be > 0.")
-    if (masses is None) == (density is None):
-        raise ValueError("give exactly one of masses= or density=.")
-    if masses is None:
-        mass = (4.0 / 3.0) * math.pi * float(density) * radius.astype(np.float64) ** 3
-    else:
-        mass = np.broadcast_to(np.asarray(masses, np.float64), (n,))
-    if not np.all(mass > 0):
-        raise ValueError("every mass must be > 0 (check masses= or density=).")
-    body = np.arange(n, dtype=np.int32) if body_ids is None else np.asarray(body_ids, np.int32)
+    arrays = particle_arrays(
+        positions, radii, masses=masses, density=density, velocities=velocities, spins=spins,
+        body_ids=body_ids, dtype=dtype,
+    )  # fmt: skip
+    return state_of(arrays)
+
+
+def state_of(a: ParticleArrays) -> State:
+    """The :class:`State` of checked particle arrays (free spheres, no lists yet)."""
+    dtype, n = a.dtype, a.n
+    hi, lo = split_positions(a.pos, dtype)
+    mass, radius, body, vel, spin = a.mass, a.radius, a.body, a.vel, a.spin
     zero3 = np.zeros((n, 3), dtype)
     placeholder = NeighborConfig(
         capacity=1, pair_capacity=1, wall_capacity=1, skin=0.0, cell_size=1.0, backend="brute"
     )
     return State(
-        pos=jnp.asarray(pos),
-        vel=jnp.asarray(_vec3("velocities", velocities, n, dtype)),
-        spin=jnp.asarray(_vec3("spins", spins, n, dtype)),
+        pos=jnp.asarray(hi),
+        pos_lo=jnp.asarray(lo),
+        vel=jnp.asarray(vel),
+        spin=jnp.asarray(spin),
         acc=jnp.asarray(zero3),
         ang_acc=jnp.asarray(zero3),
-        radius=jnp.asarray(radius),
+        radius=jnp.asarray(radius.astype(dtype)),
         mass=jnp.asarray(mass.astype(dtype)),
-        inertia=jnp.asarray((0.4 * mass * radius.astype(np.float64) ** 2).astype(dtype)),
+        inertia=jnp.asarray((0.4 * mass * radius**2).astype(dtype)),
         body=jnp.asarray(body),
         contact_mass=jnp.asarray(mass.astype(dtype)),
         field_acc=jnp.asarray(zero3),
@@ -123,6 +270,49 @@ def make_state(
             max_overlap=jnp.asarray(0.0, dtype),
         ),
     )
+
+
+def _scalar(name: str, value, what: str) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a number ({what}), got {value!r}.") from None
+    if not math.isfinite(x):
+        raise InputError(f"{name} must be finite ({what}), got {x}.")
+    return x
+
+
+def _vector(name: str, value) -> np.ndarray:
+    try:
+        v = np.asarray(value, np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a 3-vector [m/s^2], got {value!r}.") from None
+    if v.shape != (3,):
+        raise InputError(f"{name} must be a 3-vector such as (0, 0, -9.81), got shape {v.shape}.")
+    return _finite(name, v)
+
+
+def _build(name: str, value, cls, **kwargs):
+    """``cls(**kwargs)``, with its refusal of a bad choice reported under ``name``."""
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as err:
+        raise InputError(f"{name}={value!r}: {err}") from None
+
+
+def _uses(material, wall_material, name: str) -> bool:
+    """Whether any concrete value of ``name`` (``mu_r``, ``mu_t``) is nonzero."""
+    mats = [m for m in (material, wall_material) if m is not None]
+    return any(bool(np.any(np.asarray(getattr(m, name)) != 0)) for m in mats)
+
+
+def _periodic_box(periodic_box) -> tuple[float, float, float]:
+    box = np.asarray(periodic_box, np.float64)
+    if box.shape != (3,) or not np.all(np.isfinite(box)) or not np.all(box > 0):
+        raise InputError(
+            f"periodic_box must be three positive side lengths [m], got {periodic_box!r}."
+        )
+    return tuple(float(b) for b in box)
 
 
 def uses_below_one(e) -> bool:
@@ -163,9 +353,10 @@ class Simulation(eqx.Module):
         rolling: bool | None = None,
         twisting: bool | None = None,
         clip_attractive: bool = False,
-        smooth_onset: bool = False,
+        onset: str = "resolved",
+        smooth_onset: bool | None = None,
         body_ids=None,
-        rotation: str = "tsit5",
+        rotation: str = "splitting",
         self_gravity=None,
         G: float = G_SI,
         softening: float = 0.0,
@@ -175,16 +366,29 @@ class Simulation(eqx.Module):
         """Build a simulation of free spheres from arrays (SI units).
 
         ``skin`` defaults to 20% of the largest radius. ``rolling`` and
-        ``twisting`` default to on when ``material`` (or a wall material) has a
-        nonzero ``mu_r`` / ``mu_t``. ``capacity`` (neighbour slots per particle)
-        is sized automatically with headroom and grows when it overflows.
+        ``twisting`` (default ``None``) follow the parameters wherever they
+        are known: on when any ``mu_r`` / ``mu_t`` is nonzero, also after
+        :func:`jaxdem.set_param`, and always under ``jax.grad`` or ``vmap``
+        (:func:`jaxdem._system.resolved`); ``False`` switches a term off for
+        good. ``capacity`` (neighbour slots per particle) is sized
+        automatically with headroom and grows when it overflows.
+
+        Everything is checked before anything is compiled: array shapes and
+        values (:class:`jaxdem.InputError` names the argument), ``dt`` against
+        the stability limit of the stiffest contact (refused above it, a
+        warning below 10 steps per contact), the initial overlaps (refused
+        beyond 50% of a radius, naming the worst pair) and the float
+        precision against the typical overlap (:class:`jaxdem.PrecisionWarning`).
 
         ``body_ids`` ``(N,)`` (integers ``0 .. B-1``) bonds particles into rigid
         aggregates: particles with the same id move as one body whose mass,
         centre of mass and inertia come from its members; particles of one
         body never touch each other, and the dashpots use the bodies' masses.
-        ``rotation`` chooses the integrator of the bodies' rotation
-        (``"tsit5"``, ``"dopri5"`` or the fixed-step ``"rk4"``).
+        ``rotation`` chooses the integrator of the bodies' rotation: the
+        fixed-step ``"splitting"`` (default: symplectic, conserves angular
+        momentum exactly, forward- and reverse-mode derivatives) or ``"rk4"``,
+        or the adaptive ``"tsit5"`` / ``"dopri5"`` (reverse mode only);
+        see :mod:`jaxdem._rigid`.
 
         ``self_gravity`` turns on mutual gravity: ``True`` (direct sum every
         step), a method name, or a :class:`jaxdem.Gravity` (method, and
@@ -192,66 +396,90 @@ class Simulation(eqx.Module):
         default) and Plummer ``softening`` [m]. ``point_masses``
         (:class:`jaxdem.PointMasses`) adds external attractors.
         """
-        state = make_state(
-            positions,
-            radii,
-            masses=masses,
-            density=density,
-            velocities=velocities,
-            spins=spins,
-            body_ids=body_ids,
-            dtype=dtype,
-        )
-        if body_ids is not None:
-            if periodic_box is not None:
-                raise ValueError("aggregates (body_ids) in a periodic box are not supported yet.")
-            state = _with_bodies(state)
-        walls = no_walls(material) if walls is None else walls
-        dt = float(dt)
+        # 1. Everything is checked in NumPy and Python before any array is built
+        # or anything compiled (the bad-input sweep in tests/test_bad_input.py).
+        arrays = particle_arrays(
+            positions, radii, masses=masses, density=density, velocities=velocities,
+            spins=spins, body_ids=body_ids, dtype=dtype,
+        )  # fmt: skip
+        if not isinstance(material, Material):
+            raise InputError(
+                f"material must be a jaxdem.Material, got {type(material).__name__}; build one "
+                "with jd.Material(k_n, e_n, mu_s=...) or jd.suggest_parameters(...).material()."
+            )
+        if walls is not None and not isinstance(walls, Walls):
+            raise InputError(
+                f"walls must be jaxdem.Walls (jd.plane, jd.box, or their sum), got "
+                f"{type(walls).__name__}."
+            )
+        dt = _scalar("dt", dt, "the time step in seconds, e.g. jd.suggest_parameters(...).dt")
         if not dt > 0:
-            raise ValueError(f"dt must be > 0, got {dt}.")
-
-        def uses(name):
-            vals = [np.asarray(getattr(material, name)), np.asarray(getattr(walls.material, name))]
-            return bool(any(np.any(v > 0) for v in vals))
-
-        if friction == "reset" and not (
-            uses_below_one(material.e_t) and uses_below_one(walls.material.e_t)
+            raise InputError(f"dt must be > 0 [s], got {dt}; jd.suggest_parameters proposes one.")
+        gravity = _vector("gravity", gravity)
+        G = _scalar("G", G, "the gravitational constant, 6.674e-11 in SI units")
+        if not G > 0:
+            raise InputError(f"G must be > 0, got {G}.")
+        softening = _scalar("softening", softening, "a length in m, or 0")
+        if not softening >= 0:
+            raise InputError(f"softening must be >= 0 [m], got {softening}.")
+        if capacity is not None and (
+            isinstance(capacity, bool) or int(capacity) != capacity or capacity < 1
         ):
+            raise InputError(f"capacity must be a positive integer (slots), got {capacity!r}.")
+        if body_ids is not None and periodic_box is not None:
+            raise InputError(
+                "aggregates (body_ids) in a periodic box are not supported yet; drop "
+                "periodic_box= or use free spheres."
+            )
+        if smooth_onset is not None:
             warnings.warn(
-                "friction='reset' (pkdgrav's rule) slides with F_T = min(mu_s |F_N|, C_t |u_t|): "
-                "with e_t = 1 (C_t = 0) a sliding contact feels no friction at all. Give "
-                "e_t < 1, or use friction='cundall'.",
-                JaxdemWarning,
+                "smooth_onset is deprecated and has no effect: the default contact law "
+                "(onset='resolved') is continuous at contact onset and exit.",
+                DeprecationWarning,
                 stacklevel=2,
             )
-        model = ContactModel(
-            friction=friction,
-            rolling=uses("mu_r") if rolling is None else rolling,
-            twisting=uses("mu_t") if twisting is None else twisting,
-            clip_attractive=clip_attractive,
-            smooth_onset=smooth_onset,
-        )
-        r_max = float(np.max(np.asarray(state.radius)))
-        skin = 0.2 * r_max if skin is None else float(skin)
-        if skin < 0:
-            raise ValueError(f"skin must be >= 0, got {skin}.")
-        box = None if periodic_box is None else tuple(float(b) for b in periodic_box)
-        n = state.n
-        cfg = NeighborConfig(
-            capacity=capacity or 8,
-            pair_capacity=max(4 * n, 64),
-            wall_capacity=max(n, 16) if walls.count else 1,
-            skin=skin,
-            cell_size=2.0 * r_max + skin,
-            cell_capacity=8,
+        model = _build(
+            "friction", friction, ContactModel, friction=friction, rolling=rolling,
+            twisting=twisting, clip_attractive=clip_attractive, onset=onset,
+        )  # fmt: skip
+        rotation = _build("rotation", rotation, RotationSolver, method=rotation)
+        r_max = float(np.max(arrays.radius))
+        skin = 0.2 * r_max if skin is None else _scalar("skin", skin, "a length in m")
+        if not skin >= 0:
+            raise InputError(f"skin must be >= 0 [m], got {skin}.")
+        box = None if periodic_box is None else _periodic_box(periodic_box)
+        n = arrays.n
+        has_walls = walls is not None and walls.count > 0
+        cfg = _build(
+            "neighbor_backend", neighbor_backend, NeighborConfig,
+            capacity=int(capacity or 8), pair_capacity=max(4 * n, 64),
+            wall_capacity=max(n, 16) if has_walls else 1, skin=skin,
+            cell_size=2.0 * r_max + skin, cell_capacity=8,
             table_size=1 << max(10, int(math.ceil(math.log2(8 * n)))),  # few collisions
-            periodic_box=box,
-            backend=neighbor_backend,
-        )
+            periodic_box=box, backend=neighbor_backend,
+        )  # fmt: skip
         grav = _gravity_config(self_gravity, point_masses)
-        if grav is not None and not softening >= 0:
-            raise ValueError(f"softening must be >= 0 [m], got {softening}.")
+        wall_material = walls.material if has_walls else None
+        for label, mat in (("material", material), ("walls", wall_material)):
+            if mat is not None and friction == "reset" and not uses_below_one(mat.e_t):
+                warnings.warn(
+                    "friction='reset' (pkdgrav's rule) slides with F_T = min(mu_s |F_N|, "
+                    f"C_t |u_t|): with e_t = 1 ({label}) a sliding contact feels no friction "
+                    "at all. Give e_t < 1, or use friction='cundall'.",
+                    JaxdemWarning,
+                    stacklevel=2,
+                )
+        checks.check_time_step(
+            dt, arrays.mass, arrays.contact_mass(), arrays.radius, material, wall_material,
+            model, rolling_used=_uses(material, wall_material, "mu_r"),
+            twisting_used=_uses(material, wall_material, "mu_t"),
+        )  # fmt: skip
+
+        # 2. Build: arrays, bodies, lists (compiled), then the checks that need them.
+        state = state_of(arrays)
+        if body_ids is not None:
+            state = _with_bodies(state)
+        walls = no_walls(material) if walls is None else walls
         if point_masses is not None:
             state = dataclasses.replace(
                 state, points=jax.tree.map(lambda x: jnp.asarray(x, state.pos.dtype), point_masses)
@@ -260,11 +488,11 @@ class Simulation(eqx.Module):
             material=material, walls=walls, gravity=gravity, dt=dt, G=G, softening=softening
         )
         params = jax.tree.map(lambda x: jnp.asarray(x, state.pos.dtype), params)
-        system = System(
-            neighbors=cfg, model=model, rotation=RotationSolver(method=rotation), gravity=grav
-        )
-        sim = cls(state=state, params=params, system=system)
-        return sim.rebuild_neighbors().initialized()
+        system = System(neighbors=cfg, model=model, rotation=rotation, gravity=grav)
+        sim = cls(state=state, params=params, system=system).rebuild_neighbors()
+        checks.check_initial_overlaps(sim)
+        checks.check_precision(sim.state, sim.params)
+        return sim.initialized()
 
     # -- neighbour allocation -------------------------------------------------
     def rebuild_neighbors(self, *, headroom: float = HEADROOM) -> Simulation:
@@ -278,15 +506,16 @@ class Simulation(eqx.Module):
         if cfg.cell_size < reach:  # radii grew, or a hand-made config: never miss a pair
             cfg = dataclasses.replace(cfg, cell_size=reach)
         wall_pos = walls.position(st.time)
+        reach = _reach(self)
         while True:
-            nbrs = _build_jit(st.pos, st.radius, st.body, cfg, wall_pos, walls.normal)
+            nbrs = _build_jit(st.pos, st.radius, st.body, cfg, wall_pos, walls.normal, 0, reach)
             if not bool(nbrs.overflow):
                 break
             cfg = grow(cfg, nbrs, headroom)
         sized = fit(cfg, nbrs, headroom)
         if sized != cfg:
             cfg = sized
-            nbrs = _build_jit(st.pos, st.radius, st.body, cfg, wall_pos, walls.normal)
+            nbrs = _build_jit(st.pos, st.radius, st.body, cfg, wall_pos, walls.normal, 0, reach)
         return self._install(nbrs, cfg)
 
     def with_neighbor_config(self, cfg: NeighborConfig) -> Simulation:
@@ -296,9 +525,10 @@ class Simulation(eqx.Module):
         start from different states the same shapes (one compilation).
         """
         st, walls = self.state, self.params.walls
-        nbrs = _build_jit(st.pos, st.radius, st.body, cfg, walls.position(st.time), walls.normal)
+        wall_pos = walls.position(st.time)
+        nbrs = _build_jit(st.pos, st.radius, st.body, cfg, wall_pos, walls.normal, 0, _reach(self))
         if bool(nbrs.overflow):
-            raise ValueError(
+            raise InputError(
                 f"neighbour capacities of {cfg} are too small for the current state; "
                 "use rebuild_neighbors() to size them automatically."
             )
@@ -322,24 +552,31 @@ class Simulation(eqx.Module):
     def initialized(self) -> Simulation:
         """Accelerations at the current positions (the history is not advanced)."""
         sim = self.with_gravity_plan()
-        state = _initialized_jit(sim.state, sim.params, sim.system)
+        state = _initialized_jit(sim.state, sim.params, resolved(sim.system, sim.params))
         return dataclasses.replace(sim, state=state)
 
-    def with_gravity_plan(self) -> Simulation:
-        """Build the fast gravity tree's plan if it is missing or particles moved too far."""
+    def with_gravity_plan(self, *, rebuild: bool = False) -> Simulation:
+        """Build the fast gravity tree's plan if it is missing or particles moved too far.
+
+        ``rebuild=True`` builds it anew regardless. The driver does that after
+        every snapshot, so a run resumed from a snapshot (which does not store
+        the plan) builds the same plan at the same step and continues bit for bit.
+        """
         g = self.system.gravity
         if g is None or g.method != "fast" or not g.self_gravity:
             return self
         s = self.state
         plan = s.gravity_plan
-        if plan is not None and plan.n == s.n and not bool(needs_rebuild(plan, s.pos)):
+        fresh = plan is not None and plan.n == s.n and not bool(needs_rebuild(plan, s.pos))
+        if fresh and not rebuild:
             return self
         plan = build_gravity_plan(s.pos, s.mass, s.radius, g)
         return dataclasses.replace(self, state=dataclasses.replace(s, gravity_plan=plan))
 
     def step(self) -> Simulation:
         """One pure time step (jit-compiled); ``Gravity(every=k)`` steps ``k`` at once."""
-        return dataclasses.replace(self, state=_step_jit(self.state, self.params, self.system))
+        system = resolved(self.system, self.params)
+        return dataclasses.replace(self, state=_step_jit(self.state, self.params, system))
 
     def run(self, n_steps: int, **kwargs) -> Simulation:
         """Advance ``n_steps`` steps; see :func:`jaxdem.run` for the options."""
@@ -349,12 +586,23 @@ class Simulation(eqx.Module):
 
     def __repr__(self) -> str:
         cfg = self.system.neighbors
+        model = resolved(self.system, self.params).model
         return (
             f"Simulation({self.state!r}, dt={float(self.params.dt):.3g} s, "
             f"walls={self.params.walls.count}, backend={cfg.backend!r}, "
-            f"friction={self.system.model.friction!r}, rolling={self.system.model.rolling}, "
-            f"twisting={self.system.model.twisting})"
+            f"friction={model.friction!r}, rolling={model.rolling}, twisting={model.twisting})"
         )
+
+
+def _reach(sim: Simulation) -> float:
+    """One step's largest travel [m] (particle plus wall speed), as the step computes it."""
+    if sim.system.model.onset != "resolved":
+        return 0.0
+    walls = sim.params.walls
+    speed = float(np.max(np.linalg.norm(np.asarray(sim.state.vel), axis=1), initial=0.0))
+    if walls.count:
+        speed += float(np.max(np.linalg.norm(np.asarray(walls.velocity(sim.state.time)), axis=1)))
+    return speed * float(sim.params.dt)
 
 
 def _room(count, headroom, extra):
@@ -441,14 +689,19 @@ def _initialized_jit(s: State, params, system) -> State:
 
 
 def _gravity_config(self_gravity, point_masses) -> Gravity | None:
+    if point_masses is not None and not isinstance(point_masses, PointMasses):
+        raise InputError(
+            f"point_masses must be a jaxdem.PointMasses (PointMasses.create(positions, "
+            f"masses)), got {type(point_masses).__name__}."
+        )
     if isinstance(self_gravity, Gravity):
         return self_gravity
     if self_gravity is True:
         return Gravity()
     if isinstance(self_gravity, str):
-        return Gravity(method=self_gravity)
+        return _build("self_gravity", self_gravity, Gravity, method=self_gravity)
     if self_gravity not in (None, False):
-        raise ValueError(
+        raise InputError(
             f"self_gravity must be True/False, a method name or a jaxdem.Gravity, got "
             f"{self_gravity!r}."
         )
@@ -457,8 +710,9 @@ def _gravity_config(self_gravity, point_masses) -> Gravity | None:
 
 def _with_bodies(state: State) -> State:
     """Attach rigid bodies built from the members, and move members rigidly."""
+    pos = np.asarray(state.pos, np.float64) + np.asarray(state.pos_lo, np.float64)
     bodies = bodies_from_members(
-        state.pos, state.vel, state.spin, state.mass, state.radius, state.body, state.pos.dtype
+        pos, state.vel, state.spin, state.mass, state.radius, state.body, state.pos.dtype
     )
     _, vel, spin, _ = member_motion(
         bodies, state.body, bodies.com, bodies.vel, bodies.quat, bodies.spin()

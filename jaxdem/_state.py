@@ -6,6 +6,8 @@ the user created the particles (the step never reorders them).
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -47,7 +49,14 @@ class State(eqx.Module):
     """Dynamic state of a DEM system (SI units).
 
     Attributes:
-        pos: ``(N, 3)`` particle centres [m].
+        pos: ``(N, 3)`` particle centres [m], rounded to the dtype.
+        pos_lo: ``(N, 3)`` the rest of each centre, ``pos_lo = x - pos``
+            (below half a unit in the last place of ``pos``). The step carries
+            positions as this float pair and forms pair displacements as
+            ``(pos_j - pos_i) + (lo_j - lo_i)``, so relative positions are
+            resolved to the dtype's epsilon times the *separation*, not times
+            the coordinates: float32 resolves overlaps of 1e-9 m at 0.1 m from
+            the origin. Replace both together (:meth:`with_positions`).
         vel: ``(N, 3)`` velocities [m/s] (at the full step).
         spin: ``(N, 3)`` angular velocities [rad/s].
         acc: ``(N, 3)`` accelerations from the last force evaluation [m/s^2].
@@ -90,9 +99,18 @@ class State(eqx.Module):
     contacts: Contacts
     diagnostics: Diagnostics
     field_acc: Array = None
+    pos_lo: Array = None
     bodies: object = None
     points: object = None
     gravity_plan: object = None
+
+    def with_positions(self, positions) -> State:
+        """The state with particle centres set to ``positions`` ``(N, 3)`` (low part reset).
+
+        For free spheres; aggregates' members follow their bodies.
+        """
+        pos = jnp.asarray(positions, self.pos.dtype)
+        return dataclasses.replace(self, pos=pos, pos_lo=jnp.zeros_like(pos))
 
     @property
     def n(self) -> int:

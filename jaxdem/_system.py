@@ -7,18 +7,23 @@ arrays: every number in it can be differentiated, vmapped and calibrated.
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from ._contact import ContactModel
+from ._errors import InputError
 from ._gravity import G_SI, Gravity
 from ._material import Material
 from ._neighbors import NeighborConfig
 from ._rigid import RotationSolver
 from ._walls import Walls, no_walls
 
-__all__ = ["System", "Params"]
+__all__ = ["System", "Params", "resolved"]
 
 
 def _as_float(x):
@@ -70,3 +75,40 @@ class Params(eqx.Module):
     dt: Array = eqx.field(default=1e-5, converter=_as_float)
     G: Array = eqx.field(default=G_SI, converter=_as_float)
     softening: Array = eqx.field(default=0.0, converter=_as_float)
+
+
+def _values(leaves):
+    """Concrete values of ``leaves`` as NumPy arrays, or ``None`` if any is traced."""
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return None
+    return [np.asarray(x) for x in leaves]
+
+
+def resolved(system: System, params: Params) -> System:
+    """``system`` with the rolling and twisting switches decided (``True``/``False``).
+
+    ``None`` (the default) follows the parameters: on when ``mu_r`` (``mu_t``)
+    of the particles or of any wall is nonzero. When the parameters are traced
+    (under ``jax.grad``, ``jax.vmap`` or a user's ``jax.jit``) their values are
+    unknown and the term is on, so derivatives with respect to ``mu_r`` are
+    those of the full law. An explicit ``False`` with a nonzero concrete value
+    raises :class:`jaxdem.InputError`. Called at every entry point (``run``,
+    ``advance``, ``step``...), before anything is compiled.
+    """
+    model = system.model
+    changes = {}
+    for switch, name in (("rolling", "mu_r"), ("twisting", "mu_t")):
+        flag = getattr(model, switch)
+        values = _values([getattr(params.material, name), getattr(params.walls.material, name)])
+        used = None if values is None else bool(any(np.any(v != 0) for v in values))
+        if flag is None:
+            changes[switch] = True if used is None else used
+        elif flag is False and used:
+            raise InputError(
+                f"{name} is nonzero but the {switch} term is switched off "
+                f"(ContactModel({switch}=False)), so it would have no effect. Create the "
+                f"simulation with {switch}=True (or leave it unset to follow {name})."
+            )
+    if not changes:
+        return system
+    return dataclasses.replace(system, model=dataclasses.replace(model, **changes))

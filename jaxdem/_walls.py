@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ._errors import InputError
 from ._material import Material
 
 __all__ = ["Walls", "plane", "box", "no_walls"]
@@ -84,7 +85,7 @@ def plane(point, normal, material: Material) -> Walls:
     n = np.asarray(normal, dtype=float)
     norm = np.linalg.norm(n)
     if not norm > 0:
-        raise ValueError(f"plane: normal {normal} has zero length; give a nonzero 3-vector.")
+        raise InputError(f"plane: normal {normal} has zero length; give a nonzero 3-vector.")
     return Walls(
         point=jnp.asarray(point)[None],
         normal=(n / norm)[None],
@@ -104,7 +105,7 @@ def box(lo, hi, material: Material, *, open_top: bool = True) -> Walls:
     lo = np.asarray(lo, dtype=float)
     hi = np.asarray(hi, dtype=float)
     if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
-        raise ValueError(f"box: need 3-vectors with hi > lo componentwise, got lo={lo}, hi={hi}.")
+        raise InputError(f"box: need 3-vectors with hi > lo componentwise, got lo={lo}, hi={hi}.")
     walls = [
         plane(lo, (0, 0, 1), material),  # floor first
         plane(lo, (1, 0, 0), material),

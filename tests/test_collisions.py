@@ -80,12 +80,15 @@ def _one_sphere(
 
 
 # --- 1. head-on binary collision --------------------------------------------------
-# The dashpot force jumps from 0 to C_n |u_n| when a contact starts and back when
-# it ends, and an explicit step cannot place that jump inside the step: the
-# returned e then carries an O(dt) error that depends on where the contact
-# starts and ends between two steps (the "step phase"). Measured worst case
-# over phases at dt = tau/200: 1.3% (e_n = 0.2), 0.56% (0.5), 0.18% (0.8),
-# 2e-5 (1.0), halving with dt; averaged over phases it is O(dt^2) (~1e-4).
+# With the plain law (ContactModel(onset="step")) the dashpot force jumps from 0 to
+# C_n |u_n| when a contact starts and back when it ends, and an explicit step
+# cannot place that jump inside the step: the returned e then carries an O(dt)
+# error that depends on where the contact starts and ends between two steps (the
+# "step phase"). Measured worst case over phases at dt = tau/200: 1.3% (e_n = 0.2),
+# 0.56% (0.5), 0.18% (0.8), 2e-5 (1.0), halving with dt; averaged over phases it
+# is O(dt^2) (~1e-4). The default law (onset="resolved") weights the dashpot by the
+# part of the step spent in contact, and the worst case becomes O(dt^2) too:
+# 0.028% (e_n = 0.2), 0.012% (0.5), 0.005% (0.8) at tau/200.
 # (When tau/dt is an integer the start and end errors cancel exactly, which
 # hides the effect: the set-ups below use tau/dt = N + 0.37.)
 
@@ -93,7 +96,7 @@ N_HEAD_ON = 1000  # steps per head-on run (one compiled chunk)
 R_PAIR = 2.5 * S  # radius of the head-on spheres: the pair structure of test_contact_laws.py
 
 
-def _head_on(dtype, e_n, steps_per_tau, phase):
+def _head_on(dtype, e_n, steps_per_tau, phase, onset="resolved"):
     """Equal spheres at relative speed 1 m/s; returns (e_out, t_contact / tau)."""
     r = R_PAIR
     mat = jd.Material(k_n=K_N, e_n=e_n, mu_s=0.0)
@@ -113,6 +116,7 @@ def _head_on(dtype, e_n, steps_per_tau, phase):
         rolling=True,  # zero caps (mu_r = mu_t = 0): the shared pair structure
         twisting=True,
         neighbor_backend="brute",
+        onset=onset,
     )
     m = _state_mass(sim)
     tau = float(jd.contact_duration(K_N, e_n, m[0] * m[1] / (m[0] + m[1])))
@@ -148,19 +152,22 @@ def test_head_on_collision_restitution_and_duration(dtype, e_n):
         assert abs(duration - 1) < 1e-2, (phase, duration)
 
 
-def test_head_on_restitution_error_is_first_order_in_dt(dtype):
+@pytest.mark.parametrize("onset, order", [("resolved", 2), ("step", 1)])
+def test_head_on_restitution_error_order_in_dt(dtype, onset, order):
     """At the brief's dt = tau/200 the returned e of a single collision depends on
-    the step phase: for e_n = 0.5 it stays within 1% (observed 0.45% over these
-    8 phases), averages to e_n within 0.05% over the phase (observed 1.3e-4), and
-    the worst case halves with dt (ratio 2.0 observed, accepted 1.6-2.5)."""
+    the step phase: for e_n = 0.5 it stays within 1% (plain law, observed 0.45% over
+    these 8 phases; resolved onset 0.012%), averages to e_n within 0.05% over the
+    phase, and the worst case falls as dt^order with dt: ratio 2.0 for the plain
+    law (accepted 1.6-2.5), 4.0 for the resolved onset (accepted 3.2-5)."""
     phases = np.linspace(0.05, 0.95, 8)
     worst, mean = {}, {}
     for n_tau in (200.37, 400.37):
-        err = np.array([_head_on(dtype, 0.5, n_tau, ph)[0] / 0.5 - 1 for ph in phases])
+        err = np.array([_head_on(dtype, 0.5, n_tau, ph, onset)[0] / 0.5 - 1 for ph in phases])
         worst[n_tau], mean[n_tau] = np.abs(err).max(), err.mean()
-    assert worst[200.37] < 1e-2
+    assert worst[200.37] < (1e-2 if order == 1 else 3e-4), worst
     assert abs(mean[200.37]) < 5e-4
-    assert 1.6 < worst[200.37] / worst[400.37] < 2.5, worst
+    ratio = worst[200.37] / worst[400.37]
+    assert (1.6 < ratio < 2.5) if order == 1 else (3.2 < ratio < 5.0), worst
 
 
 # --- 2. bouncing on a plane -------------------------------------------------------
@@ -200,16 +207,18 @@ def test_bounce_heights_on_a_plane_stiff(x64):
 
 
 def _bounce(dtype, k_n, e_n, steps_per_tau, bounces, tol):
-    # Launched upwards from the touching position at sqrt(2 g h0): flight 0 has
-    # its apex at h0, then it bounces. (Starting in contact range keeps the
-    # structure, hence the compilation, of the other floor tests.)
-    h0 = 0.02
+    # Launched upwards at sqrt(2 g h0) from one step's travel above the touching
+    # position (outside the law's onset zone of half a step): flight 0 has its
+    # apex at h0 + that lift, then it bounces. (Starting in contact range keeps
+    # the structure, hence the compilation, of the other floor tests.)
     mat = jd.Material(k_n=k_n, e_n=e_n, mu_s=0.0)
     dt = float(jd.contact_duration(k_n, e_n, MASS)) / steps_per_tau
-    fall = math.sqrt(2 * h0 / G)
+    fall = math.sqrt(2 * 0.02 / G)
+    lift = G * fall * dt
+    h0 = 0.02 + lift
     flights = fall * 2 * (1 + sum(e_n**k for k in range(1, bounces + 1)))
     n_steps = CHUNK * (int(flights / dt) // CHUNK + 1)
-    sim = _one_sphere(dtype, mat, (0.0, 0.0, S), dt=dt, velocity=(0.0, 0.0, G * fall))
+    sim = _one_sphere(dtype, mat, (0.0, 0.0, S + lift), dt=dt, velocity=(0.0, 0.0, G * fall))
     sim, rec = rollout(sim, n_steps)
     z = rec["pos"][:, 0, 2].astype(np.float64)
     vz = rec["vel"][:, 0, 2].astype(np.float64)

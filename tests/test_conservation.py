@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -192,7 +193,9 @@ def energy_convergence(dtype, dts, total_time, seeds):
     errors = np.zeros((len(seeds), len(dts)))
     for a, seed in enumerate(seeds):
         for b, dt in enumerate(dts):
-            sim = make_sim(dtype, _elastic_material(), dt=dt, seed=seed)
+            with warnings.catch_warnings():  # tau/9 is coarse on purpose (a convergence study)
+                warnings.filterwarnings("ignore", "dt = .* steps", jd.JaxdemWarning)
+                sim = make_sim(dtype, _elastic_material(), dt=dt, seed=seed)
             errors[a, b], _ = max_energy_error(sim, total_time, chunk=25)
     mean = errors.mean(axis=0)
     slope = np.polyfit(np.log(dts), np.log(mean), 1)[0]

@@ -101,6 +101,20 @@ def damping(k, e, mu):
     return -2.0 * le * np.sqrt(k * mu / (np.pi**2 + le**2))
 
 
+def onset_weight(x, u_n, dt, onset="resolved"):
+    """Weight of the dashpot: the part of the step spent in contact (docs/model.md).
+
+    ``onset="resolved"``: ``1/2 + x / (|u_n| dt)`` within half a step's travel of
+    ``x = 0``, else 1 in contact and 0 apart; ``"step"``: 1 in contact.
+    """
+    touching = np.where(x > 0, 1.0, 0.0)
+    if onset == "step":
+        return touching
+    travel = np.abs(u_n) * dt
+    zone = np.abs(x) < 0.5 * travel
+    return np.where(zone, 0.5 + x / np.where(zone, travel, 1.0), touching)
+
+
 # --- 8. pieces of the law ------------------------------------------------------
 
 
@@ -124,27 +138,35 @@ def test_damping_coefficient_and_duration_closed_form(dtype):
 
 
 @pytest.mark.parametrize("clip", [False, True])
-def test_normal_force_closed_form(dtype, clip):
+@pytest.mark.parametrize("onset", ["resolved", "step"])
+def test_normal_force_closed_form(dtype, clip, onset):
+    """F_N = k x - w C_n u_n with the onset weight w (a third of these contacts are
+    within half a step's travel of x = 0, where w < 1 and the law acts before the
+    spheres touch); zero beyond."""
     rng = np.random.default_rng(1)
     n = 64
+    dt = 1e-6
     n_hat = random_unit(rng, n)
     x = rng.uniform(-1e-4, 1e-3, n) * S  # some not touching
     u_n = rng.uniform(-2.0, 2.0, n)  # < 0: approaching
     mu = rng.uniform(0.2, 2.0, n) * MASS
     e_n = 0.3
     mat = jd.Material(k_n=K_N, e_n=e_n, mu_s=0.0)
-    model = C.ContactModel(clip_attractive=clip)
+    model = C.ContactModel(clip_attractive=clip, onset=onset)
     force, f_t, moment, hist = law(
-        model, mat, 1e-6, geometry(n_hat, x, u_n * n_hat, mass=mu), history(shape=(n,))
+        model, mat, dt, geometry(n_hat, x, u_n * n_hat, mass=mu), history(shape=(n,))
     )
-    f_mag = K_N * x - damping(K_N, e_n, mu) * u_n  # repulsive > 0
+    w = onset_weight(x, u_n, dt, onset)
+    f_mag = K_N * np.maximum(x, 0.0) - w * damping(K_N, e_n, mu) * u_n  # repulsive > 0
     if clip:
         f_mag = np.maximum(f_mag, 0.0)
-    expected = np.where(x > 0, -f_mag, 0.0) * n_hat  # on p, n_hat points p -> n
+    expected = np.where(w > 0, -f_mag, 0.0) * n_hat  # on p, n_hat points p -> n
     np.testing.assert_allclose(force, expected, rtol=0, atol=200 * eps(dtype) * np.abs(f_mag).max())
     assert np.all(f_t == 0) and np.all(moment == 0)
     if not clip:  # the attractive dashpot tail is kept: some contacts pull
         assert np.any((x > 0) & (f_mag < 0))
+    if onset == "resolved":  # not vacuous: contacts inside the onset zone, touching or not
+        assert np.sum((w > 0) & (w < 1) & (x < 0)) >= 3 and np.sum((w < 1) & (x > 0)) >= 3
 
 
 def _random_contacts(rng, n, scale_slip):
@@ -185,7 +207,8 @@ def _trial_and_cap(mat_np, n_hat, x, u, slip, dt, mu):
     u_t = tangent(u, n_hat)
     c_n = damping(mat_np["k_n"], mat_np["e_n"], mu)
     c_t = damping(mat_np["k_t"], mat_np["e_t"], mu)
-    f_n = mat_np["k_n"] * x - c_n * np.sum(u * n_hat, axis=0)
+    u_n = np.sum(u * n_hat, axis=0)
+    f_n = mat_np["k_n"] * x - onset_weight(x, u_n, dt) * c_n * u_n
     s_new = slip + u_t * dt
     trial = mat_np["k_t"] * s_new + c_t * u_t
     return u_t, c_t, s_new, trial, mat_np["mu_s"] * np.abs(f_n)

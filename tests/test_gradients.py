@@ -72,7 +72,11 @@ def test_gradients_match_central_differences(x64, sim):
     assert int(final.nbrs.n_builds) > 10  # neighbour lists were rebuilt along the way
     assert int(final.diagnostics.n_wall_contacts) == 3  # floor contacts lasted throughout
     for i, label in enumerate(LABELS):
-        h = 1e-6 * X0[i]
+        # The law is continuous with kinks where a contact enters its onset zone
+        # (ContactModel.onset): a step of 1e-6 X0 straddled one for the initial
+        # velocity (one-sided slopes 19.6603 and 19.6694, pathwise 19.66031);
+        # at 1e-7 the central difference is 19.66031.
+        h = 1e-7 * X0[i]
         e = np.zeros_like(X0)
         e[i] = h
         fd = (float(f(x0 + e)) - float(f(x0 - e))) / (2 * h)

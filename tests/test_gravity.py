@@ -146,7 +146,9 @@ def _kepler_pair(every=1, dtype=jnp.float64, shape=shapes.tetrahedron):
     vel = np.array([[0, -v, 0]] * k + [[0, v, 0]] * k)
     period = 2 * np.pi * np.sqrt(sep**3 / (2 * m_body))
     sim = jd.Simulation.create(
-        pos, s, masses=m_body / k, velocities=vel, material=jd.Material(k_n=1e3),
+        # The bodies never touch on this orbit; k_n is soft enough for the time step,
+        # which Simulation.create checks against the stiffest possible contact.
+        pos, s, masses=m_body / k, velocities=vel, material=jd.Material(k_n=1e-2),
         dt=period / 400, body_ids=np.repeat([0, 1], k), self_gravity=jd.Gravity(every=every),
         G=1.0, dtype=dtype,
     )  # fmt: skip

@@ -378,11 +378,16 @@ def test_periodic_contact_across_face(backend):
     assert np.all((x >= 0) & (x < 0.1)), "positions are not wrapped into the box"
 
 
-def predicted_builds(disp, half_skin):
-    """Builds the skin rule makes for a displacement history ``disp`` (one per step)."""
+def predicted_builds(disp, skin, reach=None):
+    """Builds the skin rule makes for a displacement history ``disp`` (one per step).
+
+    The rule: rebuild when a particle moved more than ``(skin - reach) / 2`` since
+    the last build, ``reach`` being one step's travel (per step; default 0).
+    """
+    reach = np.zeros_like(disp) if reach is None else reach
     ref, count = 0.0, 0
-    for x in disp:
-        if abs(x - ref) > half_skin:
+    for x, r in zip(disp, reach, strict=True):
+        if abs(x - ref) > 0.5 * (skin - r):
             ref, count = x, count + 1
     return count
 
@@ -400,14 +405,16 @@ def test_rebuilds_follow_skin_criterion():
     sim = sim.run(n_steps, chunk=SLIDE_CHUNK, progress=False)
     n = np.arange(1, n_steps + 1)
     disp = 0.5 * g * dt**2 * n**2
-    expected = predicted_builds(disp, 0.5 * skin)
+    reach = g * dt * (n - 1) * dt  # speed at the start of step n, times dt
+    expected = predicted_builds(disp, skin, reach)
     assert expected > 3
     got = int(sim.state.nbrs.n_builds) - builds0
     assert got == expected
     # ... about total displacement / (skin / 2): each rebuild overshoots the
-    # threshold by at most one step's displacement.
+    # threshold by at most one step's displacement (and the threshold shrinks by
+    # half a step's travel).
     step_max = disp[-1] - disp[-2]
-    assert disp[-1] / (0.5 * skin + step_max) <= expected <= disp[-1] / (0.5 * skin)
+    assert disp[-1] / (0.5 * skin + step_max) <= expected <= disp[-1] / (0.5 * (skin - step_max))
     np.testing.assert_allclose(np.asarray(sim.state.pos[:, 2]), -disp[-1], rtol=1e-4)
     # At rest (gravity off): never rebuilt.
     rest = _floor_sim(pos, np.zeros((3, 3)), skin=skin, floor=-1.0, dt=dt, g=0.0)

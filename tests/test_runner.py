@@ -44,7 +44,7 @@ def test_moderate_overlaps_are_silent():
         (dict(radii=-1.0), "radius"),
         (dict(velocities=np.zeros((2, 3))), "velocities"),
         (dict(dt=0.0), "dt"),
-        (dict(density=None), "masses= or density="),
+        (dict(density=None), r"masses= \(kg\) or density="),
         (dict(positions=[[np.nan, 0, 0], [1, 0, 0], [2, 0, 0]]), "NaN"),
     ],
 )

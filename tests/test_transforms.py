@@ -20,21 +20,36 @@ def _pair(dtype):
     )
 
 
-def _separation_speed(sim, e_n, mu_s):
+def _final(sim, e_n, mu_s):
     mat = dataclasses.replace(sim.params.material, e_n=e_n, mu_s=mu_s)
-    out = jd.advance(
+    return jd.advance(
         dataclasses.replace(sim, params=dataclasses.replace(sim.params, material=mat)), 300
-    )
-    return out.state.vel[1, 0] - out.state.vel[0, 0]
+    ).state
+
+
+def _separation_speed(sim, e_n, mu_s):
+    out = _final(sim, e_n, mu_s)
+    return out.vel[1, 0] - out.vel[0, 0]
+
+
+def _normal_restitution(sim, e_n, mu_s):
+    """Normal separation speed over normal approach speed (the line of centres turns
+    little during the contact)."""
+    out = _final(sim, e_n, mu_s)
+    d0 = sim.state.pos[1] - sim.state.pos[0]
+    d1 = out.pos[1] - out.pos[0]
+    approach = -jnp.dot(sim.state.vel[1] - sim.state.vel[0], d0 / jnp.linalg.norm(d0))
+    return jnp.dot(out.vel[1] - out.vel[0], d1 / jnp.linalg.norm(d1)) / approach
 
 
 def test_vmap_over_restitution_returns_each_e_n(x64):
+    """Oblique and frictional: the normal restitution is e_n (observed within 0.1%:
+    0.2997, 0.4997, 0.9002; the plain onset='step' law gives 0.3063, 0.5099, 0.9020)."""
     sim = _pair(jnp.float64)
     e = jnp.array([0.3, 0.5, 0.9])
-    speeds = jax.vmap(lambda e_n: _separation_speed(sim, e_n, 0.3))(e)
-    # Separation speed / approach speed (1 m/s) ~ e_n (oblique, so only roughly).
-    np.testing.assert_allclose(np.asarray(speeds), np.asarray(e), rtol=0.02)
-    one_by_one = [float(_separation_speed(sim, float(x), 0.3)) for x in e]
+    speeds = jax.vmap(lambda e_n: _normal_restitution(sim, e_n, 0.3))(e)
+    np.testing.assert_allclose(np.asarray(speeds), np.asarray(e), rtol=3e-3)
+    one_by_one = [float(_normal_restitution(sim, float(x), 0.3)) for x in e]
     np.testing.assert_allclose(np.asarray(speeds), one_by_one, rtol=1e-12)
 
 

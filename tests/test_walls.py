@@ -177,11 +177,13 @@ def test_sphere_is_launched_when_floor_acceleration_exceeds_g():
     # stiffness lets go slightly later)
     assert math.pi / 6 <= phase < math.pi / 6 + 0.25, phase
     assert r["pos"][:, 2].max() > r["amp"] + R  # above the floor's top
-    # free flight is ballistic: a = -g while not touching
-    flying = np.nonzero(n_wall == 0)[0]
-    flying = flying[(flying > 0) & (flying < len(n_wall) - 1)]
-    flying = flying[(n_wall[flying - 1] == 0) & (n_wall[flying + 1] == 0)]
+    # free flight is ballistic: a = -g while clear of the floor (farther from it
+    # than the contact law's onset zone, half a step's relative travel)
     dt = np.diff(r["t"]).mean()
+    gap = r["pos"][:, 2] - r["floor"] - R
+    free = gap > 0.5 * np.abs(r["vel"][:, 2] - r["floor_vel"]) * dt
+    flying = np.nonzero(free[1:-1] & free[:-2] & free[2:])[0] + 1
+    assert flying.size > 100
     acc = (r["vel"][flying + 1, 2] - r["vel"][flying - 1, 2]) / (2 * dt)
     np.testing.assert_allclose(acc, -G, rtol=1e-3)
 

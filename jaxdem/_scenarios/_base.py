@@ -6,6 +6,8 @@ import abc
 import argparse
 import importlib
 
+from .._errors import InputError
+
 __all__ = ["Scenario", "get_scenario", "scenario_names"]
 
 _REGISTRY = {
@@ -32,7 +34,7 @@ class Scenario(abc.ABC):
         settings = vars(parser.parse_args([]))
         unknown = set(overrides) - set(settings) - {"dtype"}
         if unknown:
-            raise ValueError(
+            raise InputError(
                 f"scenario {self.name!r} has no setting(s) {sorted(unknown)}; "
                 f"its settings are {sorted(settings)}."
             )
@@ -60,7 +62,7 @@ def get_scenario(name: str) -> Scenario:
     try:
         target = _REGISTRY[name]
     except KeyError:
-        raise ValueError(
+        raise InputError(
             f"unknown scenario {name!r}; available: {', '.join(scenario_names())}."
         ) from None
     module, cls = target.split(":")

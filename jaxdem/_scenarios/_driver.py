@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import _io
+from .._errors import InputError
 from ._base import get_scenario
 
 __all__ = ["run_scenario"]
@@ -46,22 +47,11 @@ def run_scenario(
     scenario = get_scenario(name)
     if resume is not None:
         directory = Path(resume)
-        snap = _io.latest_snapshot(directory)
-        if snap is None:
-            raise FileNotFoundError(
-                f"--resume {directory}: no snapshot (snap_*.h5) to resume from."
-            )
-        sim, attrs = load_simulation(snap)
-        stored = attrs.get("scenario", {})
-        if stored.get("name") != name:
-            raise ValueError(
-                f"--resume {directory}: it holds scenario {stored.get('name')!r}, not {name!r}."
-            )
-        new_steps = settings.get("steps")
-        settings = dict(stored["settings"])
-        if new_steps is not None:
-            settings["steps"] = int(new_steps)
+        stored = stored_run(directory, name)
+        settings = resumed_settings(directory, stored, settings, save_every)
         save_every = stored["save_every"]
+        # Settings and dtype are checked before the snapshot is read into JAX.
+        sim, attrs = load_simulation(_io.latest_snapshot(directory))
         writer = Output(directory, resume=True, vtk=vtk, attrs=attrs_of(name, settings, save_every))
     else:
         directory = Path(out if out is not None else f"out-{name}")
@@ -74,7 +64,7 @@ def run_scenario(
         save_every = save_every or k * max(total // (10 * k), 1)
         save_every = min(save_every, total) if total else k
         if save_every % k:
-            raise ValueError(
+            raise InputError(
                 f"--save-every ({save_every}) must be a multiple of {k} (gravity kicks)."
             )
         writer = Output(
@@ -112,6 +102,58 @@ def run_scenario(
         directory / "summary.json", json.dumps(summary, indent=2, default=_json).encode()
     )
     return summary
+
+
+# Options that only change how a run is shown or saved, not what it computes.
+_PRESENTATION = frozenset({"progress", "vtk"})
+
+
+def stored_run(directory: Path, name: str) -> dict:
+    """The scenario record (name, settings, save_every) of the latest snapshot in ``directory``.
+
+    Read with h5py only, so the command line can set JAX's precision from it
+    before JAX starts.
+    """
+    snap = _io.latest_snapshot(directory) if directory.is_dir() else None
+    if snap is None:
+        raise FileNotFoundError(f"--resume {directory}: no snapshot (snap_*.h5) to resume from.")
+    stored = _io.read_snapshot_attrs(snap).get("scenario") or {}
+    if stored.get("name") != name:
+        raise InputError(
+            f"--resume {directory}: it holds scenario {stored.get('name')!r}, not {name!r}."
+        )
+    return stored
+
+
+def resumed_settings(directory: Path, stored: dict, given: dict, save_every=None) -> dict:
+    """The stored settings, with ``steps`` raised if given; any other given setting that
+    contradicts the stored one is refused, naming both values."""
+    settings = dict(stored["settings"])
+    given = {k: v for k, v in given.items() if v is not None and k not in _PRESENTATION}
+    if save_every is not None:
+        given["save_every"] = save_every
+    current = dict(settings, save_every=stored["save_every"])
+    for key, value in given.items():
+        if key == "steps":
+            continue
+        if key not in current:
+            raise InputError(f"--resume {directory}: the scenario has no setting {key!r}.")
+        if _differs(value, current[key]):
+            flag = "--" + key.replace("_", "-")
+            raise InputError(
+                f"--resume {directory}: {flag} {value} contradicts the run being resumed, which "
+                f"was started with {flag} {current[key]}. Drop {flag} to continue it as it was, "
+                "or start a new run in another folder."
+            )
+    if given.get("steps") is not None:
+        settings["steps"] = int(given["steps"])
+    return settings
+
+
+def _differs(a, b) -> bool:
+    if isinstance(a, int | float) and isinstance(b, int | float) and not isinstance(a, bool):
+        return not np.isclose(float(a), float(b), rtol=1e-12, atol=0.0)
+    return str(a) != str(b)
 
 
 def attrs_of(name, settings, save_every):

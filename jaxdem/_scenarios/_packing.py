@@ -14,6 +14,8 @@ import math
 
 import numpy as np
 
+from .._errors import InputError
+
 __all__ = ["random_packing", "Column", "Ball", "SHAPE_CHOICES", "MIXED"]
 
 SHAPE_CHOICES = ("sphere", "dumbbell", "diamond", "tetrahedron", "rod", "cube", "mixed")
@@ -30,7 +32,7 @@ def add_shape_argument(parser) -> None:
 
 def check_shape(shape: str) -> None:
     if shape not in SHAPE_CHOICES:
-        raise ValueError(f"unknown --shape {shape!r}; choose one of {', '.join(SHAPE_CHOICES)}.")
+        raise InputError(f"unknown --shape {shape!r}; choose one of {', '.join(SHAPE_CHOICES)}.")
 
 
 class Column:
@@ -44,7 +46,7 @@ class Column:
 
     def check(self, extent: float, name: str) -> None:
         if 2.0 * extent >= self.side:
-            raise ValueError(f"a {name} ({2 * extent:.3g} m across) does not fit the box.")
+            raise InputError(f"a {name} ({2 * extent:.3g} m across) does not fit the box.")
 
     def sample(self, rng, extent: float, height: float) -> np.ndarray:
         xy = rng.uniform(extent, self.side - extent, 2)
@@ -129,7 +131,7 @@ def grain_counts(shape: str, n: int, mixed: tuple[str, ...]) -> dict[str, int]:
     counts = {k: share // _shapes.get_shape(k).n_spheres for k in names}
     if sum(counts.values()) == 0:
         smallest = min(names, key=lambda k: _shapes.get_shape(k).n_spheres)
-        raise ValueError(
+        raise InputError(
             f"--n {n} is too small for --shape {shape}: a {smallest} alone has "
             f"{_shapes.get_shape(smallest).n_spheres} spheres."
         )

@@ -19,6 +19,7 @@ import math
 
 import numpy as np
 
+from .._errors import InputError
 from . import _packing
 from ._base import Scenario
 
@@ -94,14 +95,14 @@ class BoxFill(Scenario):
 
         n = settings["n"]
         if n < 1:
-            raise ValueError(f"--n must be >= 1, got {n}.")
+            raise InputError(f"--n must be >= 1, got {n}.")
         shape = settings.get("shape", "sphere")
         _packing.check_shape(shape)
         body_ids = None
         if shape == "sphere":
             spacing = settings["spacing"]
             if spacing < 2 * RADIUS:
-                raise ValueError(f"--spacing must be >= {2 * RADIUS} m (no initial overlaps).")
+                raise InputError(f"--spacing must be >= {2 * RADIUS} m (no initial overlaps).")
             pos = lattice(n, RADIUS, BOX, spacing, settings["seed"])
         else:
             pos, body_ids = self.grains(shape, n, settings["seed"])

@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 
+from .._errors import InputError
 from . import _packing
 from ._base import Scenario
 
@@ -102,10 +103,10 @@ class Collapse(Scenario):
 
         n, shape = settings["n"], settings.get("shape", "sphere")
         if n < 2:
-            raise ValueError(f"--n must be >= 2, got {n}.")
+            raise InputError(f"--n must be >= 2, got {n}.")
         _packing.check_shape(shape)
         if not math.isfinite(settings["spin"]) or abs(settings["spin"]) >= 1:
-            raise ValueError(
+            raise InputError(
                 f"--spin must be in (-1, 1) (critical spin units), got {settings['spin']}."
             )
         grains = (
@@ -115,7 +116,7 @@ class Collapse(Scenario):
         )
         fraction = settings.get("fraction", FRACTION)
         if not 0 < fraction <= 0.35:
-            raise ValueError(f"--fraction must be in (0, 0.35] (a loose cloud), got {fraction}.")
+            raise InputError(f"--fraction must be in (0, 0.35] (a loose cloud), got {fraction}.")
         pos, _, body = _packing.random_packing(grains, _packing.Ball(), fraction, settings["seed"])
         n = len(pos)
         m_sphere = DENSITY * 4.0 / 3.0 * math.pi * RADIUS**3

@@ -1,0 +1,92 @@
+"""Float-pair positions (jaxdem._floatpair): exact under jit, and contacts resolved in
+float32 far from the origin as in float64."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxdem as jd
+from jaxdem import _floatpair as fp
+
+S, RHO, K_N, G_MOON = 0.0025, 2700.0, 2.827e5, 1.62
+
+
+def test_two_sum_is_error_free_under_jit():
+    """s + e == a + b exactly (checked in float64 on float32 inputs), compiled: XLA
+    must not reassociate the compensated sums."""
+    rng = np.random.default_rng(0)
+    a = rng.uniform(-1, 1, 10_000).astype(np.float32) * 0.1
+    b = (rng.uniform(-1, 1, 10_000) * 10.0 ** rng.uniform(-12, -2, 10_000)).astype(np.float32)
+    s, e = jax.jit(fp.two_sum)(jnp.asarray(a), jnp.asarray(b))
+    exact = a.astype(np.float64) + b.astype(np.float64)
+    np.testing.assert_array_equal(np.asarray(s, np.float64) + np.asarray(e, np.float64), exact)
+    hi, lo = jax.jit(fp.add)(jnp.asarray(a), jnp.zeros_like(jnp.asarray(a)), jnp.asarray(b))
+    assert np.all(np.abs(np.asarray(lo)) <= np.spacing(np.abs(np.asarray(hi))) / 2)
+
+
+def test_tiny_drifts_accumulate_in_float32():
+    """10^4 drifts of 1e-10 m at x = 0.1 m move a float32 particle by 1e-6 m (a single
+    float32 would not move at all: 1e-10 is below half its spacing, 3.7e-9)."""
+
+    @jax.jit
+    def drift(hi, lo):
+        def body(c, _):
+            return fp.add(*c, jnp.float32(1e-10)), None
+
+        return jax.lax.scan(body, (hi, lo), None, length=10_000)[0]
+
+    hi, lo = drift(jnp.float32(0.1), jnp.float32(0.0))
+    moved = float(hi) + float(lo) - float(np.float32(0.1))
+    assert abs(moved - 1e-6) < 1e-12, moved
+
+
+def _column(dtype, offset):
+    """A column of 8 spheres resting under lunar gravity on a floor, ``offset`` from the
+    origin; lightest contact overlap m g / k_n = 1e-9 m at the top."""
+    mat = jd.Material(k_n=K_N, e_n=0.5, mu_s=0.5)
+    m = 4 / 3 * np.pi * RHO * S**3
+    n = 8
+    # stacked at their static equilibrium: contact k carries (n - k) weights
+    load = (n - np.arange(n)) * m * G_MOON / K_N
+    z = S - load[0] + np.concatenate([[0.0], np.cumsum(2 * S - load[1:])])
+    pos = np.stack([np.zeros(n), np.zeros(n), z], axis=1) + np.asarray(offset)
+    floor = jd.plane(np.asarray(offset), (0, 0, 1), mat)
+    return jd.Simulation.create(
+        pos, S, density=RHO, material=mat, walls=floor, gravity=(0, 0, -G_MOON),
+        dt=2.5e-6, dtype=dtype, neighbor_backend="brute",
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("offset", [(0.0, 0.0, 0.0), (0.1, 0.1, 0.1), (3.0, -2.0, 5.0)])
+def test_resting_column_keeps_every_contact_in_float32(offset):
+    """All 7 pair contacts and the floor contact stay closed over 2000 steps, and the
+    contact forces equal float64's to float32 round-off of the overlap (relative
+    error of the lightest force, 1e-9 m overlap, below 0.5 where a single-float
+    position at 0.1 m would lose it entirely)."""
+    prev = jax.config.read("jax_enable_x64")
+    results = {}
+    try:
+        for dtype in ("float32", "float64"):
+            jax.config.update("jax_enable_x64", dtype == "float64")
+            sim = _column(dtype, offset).run(2000, progress=False)
+            st = sim.state
+            results[dtype] = (
+                int(st.diagnostics.n_pair_contacts),
+                int(st.diagnostics.n_wall_contacts),
+                np.asarray(st.acc, np.float64)[:, 2],
+            )
+    finally:
+        jax.config.update("jax_enable_x64", prev)
+    (n32, w32, a32), (n64, w64, a64) = results["float32"], results["float64"]
+    assert (n32, w32) == (n64, w64) == (7, 1)
+    # At rest every acceleration is ~0. Each sphere has two contacts; the overlap
+    # x = s_i + s_j - |d| is rounded in float32 at the scale of 2 s (a few units in
+    # the last place of |d|, 4.7e-10 m), so the contact force per mass agrees with
+    # float64 to 2 contacts x 3 ulp x k_n / m (1.4 g here). A single-float position
+    # at 0.1 m is rounded to 7.5e-9 m: 16 times that, more than the overlaps.
+    m = 4 / 3 * np.pi * RHO * S**3
+    bound = 2 * 3 * np.spacing(np.float32(2 * S)) * K_N / m
+    assert np.max(np.abs(a32 - a64)) < bound, (a32, a64, bound)
