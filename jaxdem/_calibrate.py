@@ -219,7 +219,8 @@ def calibrate(
             trajectory length), ``"reverse"`` (``jax.grad``; use
             ``checkpoint=`` in the model for long runs) or ``"auto"``
             (forward for up to 8 parameters, unless the model has a
-            reverse-only piece such as the rotation solver of aggregates).
+            reverse-only piece such as the adaptive rotation solvers of
+            aggregates, ``rotation="tsit5"``).
     """
     t0 = time.perf_counter()
     names = tuple(initial)
@@ -233,6 +234,19 @@ def calibrate(
     for k, tr in zip(names, transforms, strict=True):
         if not tr.contains(float(initial[k])):
             raise InputError(f"calibrate: initial {k} = {initial[k]} lies outside its bounds {tr}.")
+    if mode not in ("auto", "forward", "reverse"):
+        raise InputError(f"calibrate: mode must be 'auto', 'forward' or 'reverse', got {mode!r}.")
+    if isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1:
+        raise InputError(f"calibrate: max_iter must be a positive integer, got {max_iter!r}.")
+    measured_np = np.asarray(measured, float)
+    if measured_np.size == 0 or not np.all(np.isfinite(measured_np)):
+        raise InputError(
+            "calibrate: measured contains NaN or inf (or is empty); give finite measurements."
+        )
+    if sigma is not None and not (
+        np.all(np.isfinite(np.asarray(sigma, float))) and np.all(np.asarray(sigma, float) > 0)
+    ):
+        raise InputError(f"calibrate: sigma must be > 0 and finite, got {sigma!r}.")
     measured = jnp.asarray(measured)
     sigma_given = sigma is not None
     if sigma is None:
@@ -257,9 +271,6 @@ def calibrate(
 
     def residuals_u(u):
         return residuals_of(physical(u)).ravel()
-
-    if mode not in ("auto", "forward", "reverse"):
-        raise InputError(f"calibrate: mode must be 'auto', 'forward' or 'reverse', got {mode!r}.")
 
     def plain_loss(u):
         r = residuals_u(u)
@@ -361,14 +372,12 @@ def _supports_forward(f, x) -> bool:
     """Whether ``f`` can be differentiated in forward mode (traced, not run).
 
     Reverse-only pieces (a ``jax.custom_vjp``, e.g. diffrax's adjoint in the
-    rotation of rigid aggregates) refuse ``jax.jvp``.
+    adaptive rotation solvers ``"tsit5"``/``"dopri5"``) refuse ``jax.jvp``.
     """
     try:
         jax.eval_shape(lambda x: _value_and_jacfwd(f, x), x)
-    except TypeError as err:
-        if "forward-mode" in str(err) or "custom_vjp" in str(err):
-            return False
-        raise
+    except TypeError:  # JAX refuses jvp of a custom_vjp with a TypeError
+        return False  # (any other TypeError surfaces again in reverse mode)
     return True
 
 

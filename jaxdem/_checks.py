@@ -7,8 +7,8 @@ Time step. The step (``jaxdem._integrate``) is kick-drift-kick with
 predicted velocities; on one linear spring-dashpot contact of frequency
 ``omega = sqrt(k / m)`` and damping ratio ``zeta = C / (2 sqrt(k m))`` it is
 a linear map whose spectral radius exceeds 1 above a critical
-``omega dt`` (2 without damping, less with it). :func:`critical_omega_dt`
-computes that limit from the map itself, for the two ways a spring's state
+``omega dt`` (2 without damping, less with it; sqrt(2) for history springs).
+:func:`critical_omega_dt` computes that limit from the map itself, for the two ways a spring's state
 advances: from positions (the normal overlap) and as accumulated history
 (the tangential, rolling and twisting springs, ``S += u dt``). Every mode of
 the stiffest contacts is checked (:func:`contact_modes`); ``dt`` above the
@@ -65,7 +65,9 @@ def critical_omega_dt(zeta: float, history: bool = False) -> float:
 
     ``zeta`` is the damping ratio; ``history`` selects a spring whose state is
     accumulated from velocities (tangential, rolling, twisting) instead of
-    taken from positions (normal). Without damping both give 2.
+    taken from positions (normal). Without damping: 2 for positions (leapfrog)
+    and sqrt(2) for history springs, which take the full predicted velocity
+    ``v + dt a`` over the step.
     """
     grid = np.linspace(1e-3, 4.0, 4000)
 
@@ -142,15 +144,15 @@ def contact_modes(
 
 
 def check_time_step(
-    dt: float, mass, contact_mass, radius, material, wall_material, model,
-    *, rolling_used: bool, twisting_used: bool,
+    dt: float, mass, contact_mass, radius, material, wall_material,
+    *, rolling: bool, twisting: bool,
 ) -> None:  # fmt: skip
     """Refuse ``dt`` above the stability limit of any contact mode; warn below 10 steps.
 
     ``mass``, ``contact_mass``, ``radius``: NumPy arrays over the particles.
     Pairs are checked when there are two or more particles, walls when
-    ``wall_material`` is given (each wall with its own). Rolling and twisting
-    modes count where the model has them on, or follows nonzero ``mu_r`` / ``mu_t``.
+    ``wall_material`` is given (each wall with its own). ``rolling`` and
+    ``twisting``: whether those springs are on.
     """
     mass, cmass, radius = (np.asarray(a, np.float64) for a in (mass, contact_mass, radius))
     cases = []
@@ -158,8 +160,6 @@ def check_time_step(
         cases.append(("particle pairs", material, False))
     if wall_material is not None:
         cases.append(("particle-wall contacts", wall_material, True))
-    rolling = model.rolling is True or (model.rolling is None and rolling_used)
-    twisting = model.twisting is True or (model.twisting is None and twisting_used)
     worst = None
     tau_min = math.inf
     for label, mat, wall in cases:

@@ -123,6 +123,8 @@ class Ensemble(eqx.Module):
         m = sizes.pop()
         if m < 1:
             raise InputError("an ensemble needs at least one member.")
+        for name in values:  # unknown names are refused before anything is built
+            get_param(sim.params, name)
         ens = cls.stack([sim])
         state, params = jax.tree.map(
             lambda x: jnp.broadcast_to(x, (m,) + x.shape[1:]), (ens.state, ens.params)

@@ -274,15 +274,21 @@ class PointMasses(eqx.Module):
 
     @classmethod
     def create(cls, positions, masses, velocities=None, dtype=None) -> PointMasses:
-        pos = jnp.atleast_2d(jnp.asarray(positions, dtype))
-        if pos.shape[-1] != 3:
-            raise InputError(f"point-mass positions must have shape (P, 3), got {pos.shape}.")
-        mass = jnp.broadcast_to(jnp.asarray(masses, pos.dtype), pos.shape[:1])
-        if not bool(jnp.all(mass > 0)):
-            raise InputError("point masses must be > 0.")
-        vel = jnp.zeros_like(pos) if velocities is None else jnp.asarray(velocities, pos.dtype)
-        if vel.shape != pos.shape:
-            raise InputError(f"point-mass velocities must have shape {pos.shape}, got {vel.shape}.")
+        pos = np.atleast_2d(np.asarray(positions, np.float64))
+        if pos.ndim != 2 or pos.shape[-1] != 3 or not np.all(np.isfinite(pos)):
+            raise InputError(
+                f"point-mass positions must be a finite (P, 3) array, got shape {pos.shape}."
+            )
+        mass = np.broadcast_to(np.asarray(masses, np.float64), pos.shape[:1])
+        if not (np.all(np.isfinite(mass)) and np.all(mass > 0)):
+            raise InputError(f"point masses must be finite and > 0 [kg], got {masses!r}.")
+        vel = np.zeros_like(pos) if velocities is None else np.asarray(velocities, np.float64)
+        if vel.shape != pos.shape or not np.all(np.isfinite(vel)):
+            raise InputError(
+                f"point-mass velocities must be finite with shape {pos.shape}, got {vel.shape}."
+            )
+        dtype = dtype or jnp.result_type(float)
+        pos, vel, mass = (jnp.asarray(a, dtype) for a in (pos, vel, mass))
         return cls(pos=pos, vel=vel, mass=mass, acc=jnp.zeros_like(pos))
 
     @property

@@ -35,7 +35,7 @@ from ._material import Material
 from ._neighbors import NeighborConfig
 from ._rigid import RotationSolver, quat_rotate
 from ._state import Diagnostics, State
-from ._system import Params, System, resolved
+from ._system import SWITCHES, Params, System, resolved, switch_value
 from ._walls import Walls, no_walls
 
 __all__ = ["Simulation", "make_state"]
@@ -469,10 +469,13 @@ class Simulation(eqx.Module):
                     JaxdemWarning,
                     stacklevel=2,
                 )
+        rolling_on, twisting_on = (
+            switch_value(model, switch, _uses(material, wall_material, name))
+            for switch, name in SWITCHES
+        )
         checks.check_time_step(
             dt, arrays.mass, arrays.contact_mass(), arrays.radius, material, wall_material,
-            model, rolling_used=_uses(material, wall_material, "mu_r"),
-            twisting_used=_uses(material, wall_material, "mu_t"),
+            rolling=rolling_on, twisting=twisting_on,
         )  # fmt: skip
 
         # 2. Build: arrays, bodies, lists (compiled), then the checks that need them.

@@ -97,18 +97,33 @@ def resolved(system: System, params: Params) -> System:
     """
     model = system.model
     changes = {}
-    for switch, name in (("rolling", "mu_r"), ("twisting", "mu_t")):
-        flag = getattr(model, switch)
+    for switch, name in SWITCHES:
         values = _values([getattr(params.material, name), getattr(params.walls.material, name)])
         used = None if values is None else bool(any(np.any(v != 0) for v in values))
-        if flag is None:
-            changes[switch] = True if used is None else used
-        elif flag is False and used:
-            raise InputError(
-                f"{name} is nonzero but the {switch} term is switched off "
-                f"(ContactModel({switch}=False)), so it would have no effect. Create the "
-                f"simulation with {switch}=True (or leave it unset to follow {name})."
-            )
+        flag = switch_value(model, switch, used)
+        if flag != getattr(model, switch):
+            changes[switch] = flag
     if not changes:
         return system
     return dataclasses.replace(system, model=dataclasses.replace(model, **changes))
+
+
+SWITCHES = (("rolling", "mu_r"), ("twisting", "mu_t"))
+
+
+def switch_value(model: ContactModel, switch: str, used: bool | None) -> bool:
+    """The ``rolling``/``twisting`` switch for parameters that use it (``None``: traced).
+
+    Raises :class:`jaxdem.InputError` when the term is switched off but used.
+    """
+    flag = getattr(model, switch)
+    name = dict(SWITCHES)[switch]
+    if flag is None:
+        return True if used is None else used
+    if flag is False and used:
+        raise InputError(
+            f"{name} is nonzero but the {switch} term is switched off "
+            f"(ContactModel({switch}=False)), so it would have no effect. Create the "
+            f"simulation with {switch}=True (or leave it unset to follow {name})."
+        )
+    return flag

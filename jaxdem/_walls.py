@@ -62,6 +62,16 @@ class Walls(eqx.Module):
 
         ``amplitude`` is a 3-vector [m] (e.g. ``(0, 0, 0.01)`` for vertical shaking).
         """
+        amp = np.asarray(amplitude, float)
+        if amp.shape != (3,) or not np.all(np.isfinite(amp)):
+            raise InputError(
+                f"oscillating: amplitude must be a finite 3-vector [m], got {amplitude!r}."
+            )
+        for name, value in (("omega", omega), ("phase", phase)):
+            if not (np.ndim(value) == 0 and np.isfinite(float(value))):
+                raise InputError(f"oscillating: {name} must be a finite number, got {value!r}.")
+        if float(omega) < 0:
+            raise InputError(f"oscillating: omega must be >= 0 [rad/s], got {omega}.")
         w = self.count
         amp = jnp.broadcast_to(_as_float(amplitude), (w, 3))
         return eqx.tree_at(
@@ -83,11 +93,20 @@ def _stack_material(material: Material, w: int) -> Material:
 def plane(point, normal, material: Material) -> Walls:
     """One infinite plane through ``point`` with ``normal`` facing the particles."""
     n = np.asarray(normal, dtype=float)
+    p = np.asarray(point, dtype=float)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise InputError(f"plane: point must be a finite 3-vector [m], got {point!r}.")
+    if n.shape != (3,) or not np.all(np.isfinite(n)):
+        raise InputError(f"plane: normal must be a finite 3-vector, got {normal!r}.")
     norm = np.linalg.norm(n)
     if not norm > 0:
         raise InputError(f"plane: normal {normal} has zero length; give a nonzero 3-vector.")
+    if not isinstance(material, Material):
+        raise InputError(
+            f"plane: material must be a jaxdem.Material, got {type(material).__name__}."
+        )
     return Walls(
-        point=jnp.asarray(point)[None],
+        point=p[None],
         normal=(n / norm)[None],
         amplitude=jnp.zeros((1, 3)),
         omega=jnp.zeros((1,)),

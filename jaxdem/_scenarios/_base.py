@@ -42,6 +42,11 @@ class Scenario(abc.ABC):
         return settings
 
     @abc.abstractmethod
+    def validate(self, settings: dict) -> None:
+        """Refuse bad settings (:class:`jaxdem.InputError`) before any folder is made or
+        anything built."""
+
+    @abc.abstractmethod
     def build(self, settings: dict):
         """The initial :class:`jaxdem.Simulation` for the settings."""
 

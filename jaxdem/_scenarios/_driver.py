@@ -56,6 +56,9 @@ def run_scenario(
     else:
         directory = Path(out if out is not None else f"out-{name}")
         settings = scenario.settings(**{k: v for k, v in settings.items() if v is not None})
+        scenario.validate(settings)
+        if save_every is not None and save_every <= 0:
+            raise InputError(f"--save-every must be a positive number of steps, got {save_every}.")
         _io.prepare_output_dir(directory, overwrite=overwrite)  # fail before any work
         sim = scenario.build(settings)
         # With Gravity(every=k) the run advances in units of k steps.

@@ -88,22 +88,30 @@ class BoxFill(Scenario):
         )  # fmt: skip
         parser.add_argument("--seed", type=int, default=0, help="seed of the initial positions")
 
+    def validate(self, settings):
+        if settings["n"] < 1:
+            raise InputError(f"--n must be >= 1, got {settings['n']}.")
+        _packing.check_shape(settings.get("shape", "sphere"))
+        if not settings["spacing"] >= 2 * RADIUS:
+            raise InputError(f"--spacing must be >= {2 * RADIUS} m (no initial overlaps).")
+        for key in ("time", "dt"):
+            value = settings.get(key)
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise InputError(f"--{key} must be > 0, got {value}.")
+        if settings.get("steps") is not None and settings["steps"] < 0:
+            raise InputError(f"--steps must be >= 0, got {settings['steps']}.")
+
     def build(self, settings):
         import jaxdem as jd
 
         from .._demparams import suggest_parameters
 
+        self.validate(settings)
         n = settings["n"]
-        if n < 1:
-            raise InputError(f"--n must be >= 1, got {n}.")
         shape = settings.get("shape", "sphere")
-        _packing.check_shape(shape)
         body_ids = None
         if shape == "sphere":
-            spacing = settings["spacing"]
-            if spacing < 2 * RADIUS:
-                raise InputError(f"--spacing must be >= {2 * RADIUS} m (no initial overlaps).")
-            pos = lattice(n, RADIUS, BOX, spacing, settings["seed"])
+            pos = lattice(n, RADIUS, BOX, settings["spacing"], settings["seed"])
         else:
             pos, body_ids = self.grains(shape, n, settings["seed"])
         v_max = max(math.sqrt(2 * GRAVITY * float(pos[:, 2].max())), 0.1)

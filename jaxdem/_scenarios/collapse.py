@@ -95,28 +95,32 @@ class Collapse(Scenario):
         )  # fmt: skip
         parser.add_argument("--seed", type=int, default=0, help="seed of the initial cloud")
 
+    def validate(self, settings):
+        if settings["n"] < 2:
+            raise InputError(f"--n must be >= 2, got {settings['n']}.")
+        _packing.check_shape(settings.get("shape", "sphere"))
+        if not math.isfinite(settings["spin"]) or abs(settings["spin"]) >= 1:
+            raise InputError(
+                f"--spin must be in (-1, 1) (critical spin units), got {settings['spin']}."
+            )
+        fraction = settings.get("fraction", FRACTION)
+        if not 0 < fraction <= 0.35:
+            raise InputError(f"--fraction must be in (0, 0.35] (a loose cloud), got {fraction}.")
+
     def build(self, settings):
         import jaxdem as jd
 
         from .._demparams import suggest_parameters
         from .._shapes import sphere
 
+        self.validate(settings)
         n, shape = settings["n"], settings.get("shape", "sphere")
-        if n < 2:
-            raise InputError(f"--n must be >= 2, got {n}.")
-        _packing.check_shape(shape)
-        if not math.isfinite(settings["spin"]) or abs(settings["spin"]) >= 1:
-            raise InputError(
-                f"--spin must be in (-1, 1) (critical spin units), got {settings['spin']}."
-            )
         grains = (
             [sphere(RADIUS)] * n
             if shape == "sphere"
             else _packing.grains(shape, n, RADIUS, MIXED, settings["seed"])
         )
         fraction = settings.get("fraction", FRACTION)
-        if not 0 < fraction <= 0.35:
-            raise InputError(f"--fraction must be in (0, 0.35] (a loose cloud), got {fraction}.")
         pos, _, body = _packing.random_packing(grains, _packing.Ball(), fraction, settings["seed"])
         n = len(pos)
         m_sphere = DENSITY * 4.0 / 3.0 * math.pi * RADIUS**3
