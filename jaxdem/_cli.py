@@ -82,12 +82,14 @@ def main(argv=None) -> int:
             # contradicts a stored one is refused by run_scenario, naming both values.
             from pathlib import Path
 
-            from ._scenarios._driver import stored_run
+            from ._scenarios._driver import resumed_settings, stored_run
 
-            stored = stored_run(Path(args.resume), args.scenario)
-            dtype = stored["settings"].get("dtype", "float32")
+            directory = Path(args.resume)
+            stored = stored_run(directory, args.scenario)
             given = _given(argv)
             settings = {k: v for k, v in settings.items() if k in given}
+            resumed_settings(directory, stored, settings, save_every)  # contradictions
+            dtype = stored["settings"].get("dtype", "float32")
         import jax
 
         if dtype == "float64":

@@ -1,0 +1,192 @@
+"""Faults a long run must survive: a resume keeps every setting, a kill while writing a
+snapshot loses nothing, a full disk stops cleanly, a non-finite state is named."""
+
+from __future__ import annotations
+
+import errno
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+import jaxdem as jd
+from jaxdem import _io
+from jaxdem._scenarios._driver import run_scenario
+
+SMALL = dict(n=60, steps=300, spacing=0.012, progress=False, save_every=100)
+CLI = [sys.executable, "-m", "jaxdem._cli", "run", "box-fill"]
+SMALL_CLI = ["--n", "60", "--spacing", "0.012", "--save-every", "100", "--no-progress"]
+
+
+def _same_snapshots(a_dir, b_dir, step):
+    a, _ = _io.read_snapshot(a_dir / f"snap_{step:08d}.h5")
+    b, _ = _io.read_snapshot(b_dir / f"snap_{step:08d}.h5")
+    assert a.keys() == b.keys()
+    for key in a:
+        assert a[key].dtype == b[key].dtype, key
+        assert np.array_equal(a[key], b[key]), key
+
+
+def _cli(*args, cwd):
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, cwd=cwd)
+
+
+def test_cli_resume_keeps_float64_and_refuses_contradictions(tmp_path, x64):
+    """Started in float64, resumed with the README's command (no --dtype): it goes on
+    in float64 (before: float32, 2e-5 m off) and equals the uninterrupted run bit for
+    bit; an option that contradicts the stored run is refused, naming both values."""
+    part = tmp_path / "part"
+    first = _cli(*SMALL_CLI, "--steps", "200", "--dtype", "float64", "--out", str(part),
+                 cwd=tmp_path)  # fmt: skip
+    assert first.returncode == 0, first.stderr
+    second = _cli("--resume", str(part), "--steps", "300", cwd=tmp_path)
+    assert second.returncode == 0, second.stderr
+    assert "truncated" not in second.stderr
+    full = tmp_path / "full"
+    run_scenario("box-fill", full, **SMALL, dtype="float64")
+    _same_snapshots(full, part, 300)
+    arrays, _ = _io.read_snapshot(part / "snap_00000300.h5")
+    assert arrays["state/pos"].dtype == np.float64
+    for option, stored in (("--dtype", "float64"), ("--n", "60"), ("--seed", "0")):
+        value = {"--dtype": "float32", "--n": "100", "--seed": "3"}[option]
+        res = _cli("--resume", str(part), "--steps", "400", option, value, cwd=tmp_path)
+        assert res.returncode == 2
+        assert f"{option} {value} contradicts" in res.stderr, res.stderr
+        assert f"started with {option} {stored}" in res.stderr, res.stderr
+    assert not (part / "snap_00000400.h5").exists()
+
+
+def test_kill_while_writing_a_snapshot_loses_nothing(tmp_path):
+    """SIGKILL while the snapshot of step 200 is being written (its temp file is
+    complete but not yet renamed): snapshots 0 and 100 stay readable, no snapshot
+    200 appears, and --resume removes the stale temp file and continues from step
+    100 to the uninterrupted result, bit for bit."""
+    part = tmp_path / "part"
+    script = textwrap.dedent(f"""
+        import sys, time
+        from jaxdem import _io
+        from jaxdem._scenarios._driver import run_scenario
+        fsync = _io._fsync_path
+        def hang(path):
+            if "snap_00000200" in str(path) and str(path).endswith(".tmp"):
+                print("WRITING", flush=True)
+                time.sleep(600)
+            fsync(path)
+        _io._fsync_path = hang
+        run_scenario("box-fill", {str(part)!r}, **{SMALL!r})
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
+                            cwd=tmp_path)  # fmt: skip
+    try:
+        for line in proc.stdout:
+            if line.strip() == "WRITING":
+                os.kill(proc.pid, signal.SIGKILL)
+                break
+    finally:
+        proc.wait(timeout=120)
+    assert proc.returncode == -signal.SIGKILL
+    names = {p.name for p in part.iterdir()}
+    assert {"snap_00000000.h5", "snap_00000100.h5"} <= names
+    assert "snap_00000200.h5" not in names
+    stale = [n for n in names if n.startswith(".snap_00000200.h5.") and n.endswith(".tmp")]
+    assert stale, names
+    _io.read_snapshot(part / "snap_00000100.h5")  # readable
+    run_scenario("box-fill", None, resume=part, steps=300, progress=False)
+    assert not [n for n in os.listdir(part) if n.endswith(".tmp")]
+    full = tmp_path / "full"
+    run_scenario("box-fill", full, **SMALL)
+    _same_snapshots(full, part, 300)
+
+
+def test_full_disk_stops_with_a_clear_error_and_keeps_earlier_snapshots(tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    write = _io.write_snapshot
+
+    def full_disk(path, arrays, attrs=None):
+        if "snap_00000200" in str(path):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return write(path, arrays, attrs)
+
+    monkeypatch.setattr(_io, "write_snapshot", full_disk)
+    with pytest.raises(jd.OutputError, match="No space left on device") as err:
+        run_scenario("box-fill", out, **SMALL)
+    message = str(err.value)
+    assert "step 200" in message and "snap_00000100.h5" in message and "--resume" in message
+    for step in (0, 100):
+        _io.read_snapshot(out / f"snap_{step:08d}.h5")
+    assert not [n for n in os.listdir(out) if n.endswith(".tmp")]
+    monkeypatch.setattr(_io, "write_snapshot", write)  # space freed: resume finishes
+    run_scenario("box-fill", None, resume=out, steps=300, progress=False)
+    assert (out / "snap_00000300.h5").exists()
+
+
+S, RHO, K_N = 0.01, 2700.0, 2.827e5
+
+
+def _pair_and_bystander(walls=None):
+    mat = jd.Material(k_n=K_N, e_n=0.5, mu_s=0.5)
+    pos = [[0.0, 0.0, 0.1], [1.98 * S, 0.0, 0.1], [0.5, 0.5, 0.1]]
+    tau = float(jd.contact_duration(K_N, 0.5, 0.5 * 4 / 3 * np.pi * RHO * S**3))
+    return jd.Simulation.create(pos, S, density=RHO, material=mat, dt=tau / 50, walls=walls)
+
+
+def test_nonfinite_state_names_step_particles_and_force():
+    """k_n set to NaN after creation: the run stops at the first step, naming the two
+    touching particles, the pair force as the origin and their contact; the last
+    finite state comes with the error."""
+    sim = _pair_and_bystander()
+    sim = jd.Simulation(sim.state, jd.set_param(sim.params, "material.k_n", np.nan), sim.system)
+    with pytest.raises(jd.NonFiniteError) as err:
+        sim.run(200, chunk=100, progress=False)
+    message = str(err.value)
+    assert "after step 0" in message, message
+    assert "2 particle(s) [0, 1]" in message, message
+    assert "contact force from particle pairs" in message, message
+    assert "closest neighbour is particle 1" in message, message
+    good = err.value.simulation
+    assert int(good.state.step_count) == 0 and np.isfinite(np.asarray(good.state.vel)).all()
+
+
+def test_nonfinite_wall_force_is_named():
+    mat = jd.Material(k_n=K_N, e_n=0.5)
+    floor = jd.plane((0, 0, 0.1 - 0.99 * S), (0, 0, 1), mat)  # sphere 0 touches it
+    sim = _pair_and_bystander(walls=floor)
+    params = jd.set_param(sim.params, "walls.material.e_n", np.nan)
+    sim = jd.Simulation(sim.state, params, sim.system)
+    with pytest.raises(jd.NonFiniteError, match="contact force from walls"):
+        sim.run(100, progress=False)
+
+
+def test_advance_raises_on_overflow_and_on_nan_unless_told_not_to():
+    """advance keeps its capacities: a pair list of one slot overflows when a second
+    pair comes near. By default that raises (as a NaN state does); throw=False
+    returns the state with its overflow flag set."""
+    mat = jd.Material(k_n=K_N, e_n=0.5)
+    pos = [[0.0, 0.0, 0.0], [2.1 * S, 0.0, 0.0], [4.2 * S, 0.0, 0.0]]  # gaps of 1 mm
+    vel = [[1.0, 0, 0], [0.0, 0, 0], [-1.0, 0, 0]]
+    tau = float(jd.contact_duration(K_N, 0.5, 0.5 * 4 / 3 * np.pi * RHO * S**3))
+    sim = jd.Simulation.create(pos, S, density=RHO, velocities=vel, material=mat, dt=tau / 50,
+                               skin=0.05 * S, neighbor_backend="brute")  # fmt: skip
+    cfg = sim.system.neighbors
+    import dataclasses
+
+    small = sim.with_neighbor_config(dataclasses.replace(cfg, capacity=1, pair_capacity=1))
+    with pytest.raises(Exception, match="neighbour list overflowed"):
+        jax.block_until_ready(jd.advance(small, 400).state.pos)
+    out = jd.advance(small, 400, throw=False)
+    assert bool(out.state.nbrs.overflow)
+    bad = jd.Simulation(sim.state, jd.set_param(sim.params, "dt", np.nan), sim.system)
+    with pytest.raises(Exception, match="NaN or infinite"):
+        jax.block_until_ready(jd.advance(bad, 10).state.pos)
+    with pytest.raises(Exception, match="NaN or infinite"):
+        jax.block_until_ready(jd.trajectory(bad, 10, _height)[1])
+    assert not np.isfinite(np.asarray(jd.advance(bad, 10, throw=False).state.pos)).all()
+
+
+def _height(state):
+    return state.pos[:, 2]
