@@ -151,3 +151,31 @@ def test_naive_and_segment_reductions_agree(x64):
     np.testing.assert_allclose(
         np.asarray(a.state.bodies.w_body), np.asarray(b.state.bodies.w_body), rtol=1e-12, atol=1e-12
     )
+
+
+@pytest.mark.slow  # a minute on a cold compilation cache (the rotation solver: tests/test_rigid.py)
+def test_forward_and_reverse_mode_through_aggregates_agree(x64):
+    """jax.jvp through a simulation with bodies (it raised with the adaptive rotation
+    solver, whose diffrax adjoint is reverse-only) equals jax.grad (observed 2e-10)
+    and central differences (h = 1e-5: 2.5e-5; smaller steps meet round-off): a
+    dumbbell tumbling onto a floor, d(height)/d(e_n)."""
+    mat = jd.Material(k_n=2e4, e_n=0.5, mu_s=0.5)
+    q = shapes.random_quaternions(1, seed=2)[0]
+    pos = shapes.dumbbell(R).place(np.array([0.0, 0.0, 3 * R]), q)
+    sim = jd.Simulation.create(
+        pos, R, density=RHO, material=mat, walls=jd.plane((0, 0, 0), (0, 0, 1), mat),
+        gravity=(0, 0, -9.81), dt=1e-5, body_ids=[0, 0], velocities=[[0, 0, -0.3]] * 2,
+    )  # fmt: skip
+
+    def height(e):
+        p = jd.set_param(sim.params, "e_n", e)
+        out = jd.advance(jd.Simulation(sim.state, p, sim.system), 1500).state
+        return out.bodies.com[0, 2] + 0.1 * out.bodies.w_body[0, 0]
+
+    forward = float(jax.jvp(height, (0.5,), (1.0,))[1])
+    reverse = float(jax.grad(height)(0.5))
+    h = 1e-5
+    central = (float(height(0.5 + h)) - float(height(0.5 - h))) / (2 * h)
+    assert forward != 0
+    assert abs(forward - reverse) < 1e-9 * abs(forward)
+    assert abs(forward - central) < 1e-4 * abs(forward), (forward, central)

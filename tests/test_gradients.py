@@ -151,3 +151,69 @@ def test_float32_gradient_through_a_jittered_pile_is_finite():
 
     grad = np.asarray(jax.grad(f)(jnp.asarray([0.5, 0.4], jnp.float32)))
     assert np.all(np.isfinite(grad)) and grad[0] != 0, grad
+
+
+# --- derivatives that used to be silently wrong --------------------------------------
+
+
+def _rebound(e_n=0.7, onset="resolved"):
+    """A sphere hitting a plane at 1 m/s, no gravity, dt = tau / 800.37."""
+    r, rho, k = 0.01, 2700.0, 1e5
+    m = 4 / 3 * np.pi * rho * r**3
+    mat = jd.Material(k_n=k, e_n=e_n, mu_s=0.0)
+    dt = float(jd.contact_duration(k, e_n, m)) / 800.37
+    sim = jd.Simulation.create(
+        [[0, 0, r + 0.37 * dt]], r, density=rho, velocities=[[0, 0, -1.0]], material=mat,
+        walls=jd.plane((0, 0, 0), (0, 0, 1), mat), dt=dt, neighbor_backend="brute", onset=onset,
+    )  # fmt: skip
+    return sim, 1300
+
+
+@pytest.mark.parametrize("onset", ["resolved", pytest.param("step", marks=pytest.mark.slow)])
+def test_pathwise_derivative_at_contact_exit_is_the_trend(x64, onset):
+    """d v_out / d e_n against the secant over e_n in 0.65..0.75 (the exit moves by
+    tens of steps). Resolved onset (default): 0.99985 against 0.99974 (1.1e-4). The
+    plain law (onset="step"), whose force jumps from -C v_n to 0 when the overlap
+    closes, gives 0.974 against 1.005: 3% off, a bias Gauss-Newton errors inherit."""
+    sim, n = _rebound(onset=onset)
+
+    def v_out(e):
+        p = jd.set_param(sim.params, "e_n", e)
+        return jd.advance(jd.Simulation(sim.state, p, sim.system), n).state.vel[0, 2]
+
+    es = np.linspace(0.65, 0.75, 11)
+    outs = np.asarray(jax.vmap(v_out)(jnp.asarray(es)))
+    secant = np.polyfit(es, outs, 1)[0]
+    pathwise = float(jax.grad(v_out)(0.7))
+    if onset == "resolved":
+        assert abs(pathwise / secant - 1) < 1e-3, (pathwise, secant)
+    else:
+        assert abs(pathwise / secant - 1) > 1e-2, (pathwise, secant)
+
+
+def test_rolling_follows_mu_r_set_after_creation(x64):
+    """Created with mu_r = 0 (rolling was static structure: off), then mu_r set to 0.1:
+    the rolling resistance acts (the ball slows down), and d(distance)/d(mu_r) at
+    mu_r = 0 is the one-sided slope, not 0. An explicit rolling=False refuses it."""
+    r, rho, k = 0.005, 2500.0, 2e4
+    mat = jd.Material(k_n=k, e_n=0.5, mu_s=0.5, mu_r=0.0)
+    m = 4 / 3 * np.pi * rho * r**3
+    z = r - m * 9.81 / k
+    floor = jd.plane((0, 0, 0), (0, 0, 1), mat)
+    args = dict(density=rho, material=mat, walls=floor, gravity=(0, 0, -9.81),
+                velocities=[[0.2, 0, 0]], spins=[[0, 0.2 / r, 0]], dt=2e-5)  # fmt: skip
+    sim = jd.Simulation.create([[0, 0, z]], r, **args)
+
+    def distance(mu_r):
+        p = jd.set_param(sim.params, "mu_r", mu_r)
+        return jd.advance(jd.Simulation(sim.state, p, sim.system), 2000).state.pos[0, 0]
+
+    free, resisted = float(distance(0.0)), float(distance(0.1))
+    assert resisted < free - 1e-4, (free, resisted)  # observed 8.00 mm against 7.72 mm
+    slope = float(jax.grad(distance)(0.0))
+    one_sided = (float(distance(1e-6)) - free) / 1e-6
+    assert slope < 0 and abs(slope / one_sided - 1) < 1e-3, (slope, one_sided)
+    off = jd.Simulation.create([[0, 0, z]], r, **args, rolling=False)
+    with_mu_r = jd.Simulation(off.state, jd.set_param(off.params, "mu_r", 0.1), off.system)
+    with pytest.raises(jd.InputError, match="rolling term is switched off"):
+        jd.advance(with_mu_r, 10)

@@ -123,7 +123,7 @@ def test_bad_input_is_named():
         gravity_accelerations(np.zeros((2, 2)), np.ones(2))
     with pytest.raises(ValueError, match="every"):
         jd.Gravity(every=0)
-    with pytest.raises(ValueError, match="point masses must be > 0"):
+    with pytest.raises(ValueError, match="point masses must be finite and > 0"):
         jd.PointMasses.create([[0.0, 0, 0]], [0.0])
 
 

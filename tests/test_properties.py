@@ -88,7 +88,9 @@ def test_law_respects_its_caps(
     fn_abs = np.linalg.norm(f_n)
     tol = 1e-9 * max(fn_abs, 1e-300) + 1e-300
     assert np.linalg.norm(f_t) <= mat["mu_s"] * fn_abs + tol
-    assert abs(np.dot(f_t, n_hat)) <= 1e-9 * (np.linalg.norm(f_t) + tol)
+    # f_t in the tangent plane, to round-off of the whole force (u_t = u - (u.n) n
+    # keeps a normal residue of order eps |u|)
+    assert abs(np.dot(f_t, n_hat)) <= 1e-12 * (np.linalg.norm(force) + tol)
     br = mat["beta"] * r_eff
     m_twist = np.dot(moment, n_hat)
     m_roll = moment - m_twist * n_hat
