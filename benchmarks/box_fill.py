@@ -14,7 +14,7 @@ LIGGGHTS on one process).
 
     python benchmarks/box_fill.py [--quick] [--steps 2000] [--vs-liggghts]
         [--shape spheres|dumbbells|tetrahedra|cubes] [--reduction segment|naive]
-        [--rotation tsit5|dopri5|rk4]
+        [--rotation splitting|rk4|tsit5|dopri5]
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ SHAPES = {"spheres": ("a_spheres", 1), "dumbbells": ("b_dumbbells", 2),
 
 
 def build_sim(
-    case: str, dtype, spheres_per_body: int = 1, naive: bool = False, rotation: str = "tsit5"
+    case: str, dtype, spheres_per_body: int = 1, naive: bool = False, rotation: str = "splitting"
 ):
     import dataclasses
 
@@ -89,7 +89,8 @@ def aggregate_ms(sim, repeats: int, dt: float = DT) -> float:
     @jax.jit
     def ops(bodies):
         def body(bb, _):
-            q, w = rotate_bodies(bb.quat, bb.w_body, bb.torque, bb.inertia, dt, sy.rotation)
+            torque = None if sy.rotation.method == "splitting" else bb.torque
+            q, w = rotate_bodies(bb.quat, bb.w_body, torque, bb.inertia, dt, sy.rotation)
             pos, vel, spin, arm = member_motion(bb, st.body, bb.com, bb.vel, q, bb.spin())
             f, t = body_sums(pos, spin, arm, st.body, bb.count, sy.naive_reduction)
             # every result feeds the next iteration, so nothing is dead or hoisted
@@ -212,8 +213,9 @@ def main():
         help="per-aggregate sums: segment sums or the naive member search",
     )  # fmt: skip
     parser.add_argument(
-        "--rotation", choices=("tsit5", "dopri5", "rk4"), default="tsit5",
-        help="rotation solver of the aggregates (adaptive tsit5/dopri5 or fixed-step rk4)",
+        "--rotation", choices=("splitting", "rk4", "tsit5", "dopri5"), default="splitting",
+        help="rotation solver of the aggregates (fixed-step splitting or rk4, adaptive "
+        "tsit5/dopri5)",
     )  # fmt: skip
     args = parser.parse_args()
     dtype = apply_dtype(args.dtype)

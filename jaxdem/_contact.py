@@ -126,11 +126,6 @@ class ContactGeometry(NamedTuple):
     mass: Array
 
 
-# Below this normal travel per step [m] a contact's onset is not resolved (it would
-# be narrower than 1e-19 m); keeps x / travel and its derivatives finite.
-_TINY_TRAVEL = 1e-19
-
-
 def _carry(vec: V3, n_hat: V3, angle) -> V3:
     """Carry a tangent-plane history vector into the current contact frame.
 
@@ -190,13 +185,13 @@ def contact_law(
     if model.onset == "resolved":
         # Within half a step's normal travel of x = 0 the contact is entered or
         # left during the step: weight the dashpot by the part of the step in
-        # contact (1/2 at x = 0). The law then acts from x = -|u_n| dt / 2.
-        travel = jnp.abs(u_dot_n) * dt
-        zone = (jnp.abs(x) < 0.5 * travel) & (travel > _TINY_TRAVEL)
-        inside = 0.5 + x / jnp.where(zone, travel, 1.0)
-        weight = jnp.where(zone, inside, jnp.where(touching, 1.0, 0.0))
-        damping = damping * weight
-        touching = weight > 0  # where the law acts (diagnostics count x > 0)
+        # contact, w = 1/2 + x / (|u_n| dt), so w C_n u_n = C_n (u_n / 2 +
+        # sign(u_n) x / dt) (no division by the travel: finite at rest). The law
+        # then acts from x = -|u_n| dt / 2.
+        zone = 2.0 * jnp.abs(x) < jnp.abs(u_dot_n) * dt
+        partial = c_n * (0.5 * u_dot_n + jnp.sign(u_dot_n) * x * (1.0 / dt))
+        damping = jnp.where(zone, partial, jnp.where(touching, damping, 0.0))
+        touching = touching | zone  # where the law acts (diagnostics count x > 0)
     f_n_mag = mat.k_n * jnp.maximum(x, 0.0) - damping  # > 0 is repulsive (along -n_hat on p)
     if model.clip_attractive:
         f_n_mag = jnp.maximum(f_n_mag, 0.0)

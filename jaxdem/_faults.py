@@ -56,15 +56,14 @@ def _force_parts(state, params, system):
     vel = jnp.where(jnp.isfinite(state.vel), state.vel, 0.0)
     spin = jnp.where(jnp.isfinite(state.spin), state.spin, 0.0)
     particles = Particles.of(state, vel, spin)
-    dt = params.dt
+    dt, model = params.dt, system.model
     f_p = pair_forces(
-        system.model, system.neighbors, params.material, dt, particles,
-        state.nbrs.lo, state.nbrs.hi, state.contacts.pairs,
-    )[0].stack(axis=1)  # fmt: skip
+        model, system.neighbors, params.material, dt, particles, state.nbrs, state.contacts.pairs
+    )
     f_w = wall_forces(
-        system.model, params.walls, state.time, dt, particles,
-        state.nbrs.wall_p, state.nbrs.wall_w, state.contacts.walls,
-    )[0].stack(axis=1)  # fmt: skip
+        model, params.walls, state.time, dt, particles, state.nbrs, state.contacts.walls
+    )
+    f_p, f_w = f_p[0].stack(axis=1), f_w[0].stack(axis=1)
     field = gravity_field(state, params, system) if system.gravity is not None else f_p * 0
     return f_p, f_w, field
 

@@ -6,9 +6,10 @@ higher index ``hi``; the force on ``hi`` is exactly minus the force on
 are conserved to round-off. Per-particle sums are ``segment_sum`` over the
 pair ends (out-of-range sentinel entries are dropped).
 
-Both laws take the particles as one :class:`Particles` value. Pair
-displacements use the float-pair positions (``_floatpair``), so they are
-resolved at the scale of the separation, not of the coordinates.
+Both laws take the particles as one :class:`Particles` value and the
+neighbour lists. Pair displacements are formed from the float-pair
+positions (``_floatpair``), so they are resolved at the scale of the
+separation, not of the coordinates.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from jax import Array
 from . import _vec as V
 from ._contact import ContactGeometry, ContactHistory, ContactModel, contact_law
 from ._material import Material
-from ._neighbors import NeighborConfig, displacement
+from ._neighbors import NeighborConfig, NeighborList, displacement
 from ._vec import V3
 from ._walls import Walls
 
@@ -32,7 +33,7 @@ __all__ = ["Particles", "pair_forces", "wall_forces"]
 class Particles(NamedTuple):
     """What the contact laws read of every particle (components as :class:`V3`, ``(N,)``).
 
-    pos, pos_lo: centre as a float pair ``pos + pos_lo`` [m].
+    pos, pos_lo: centre as a float pair ``pos + pos_lo`` [m] (``_floatpair``).
     vel: velocity [m/s] (the predicted one, in the step).
     spin: angular velocity [rad/s].
     radius: ``(N,)`` sphere radius [m].
@@ -68,16 +69,19 @@ def pair_forces(
     mat: Material,
     dt,
     particles: Particles,
-    lo: Array,
-    hi: Array,
+    nbrs: NeighborList,
     hist: ContactHistory,
 ):
-    """Per-particle contact force and torque from the pair list ``lo``, ``hi`` ``(P,)``.
+    """Per-particle contact force and torque from the pair list ``nbrs.lo``, ``nbrs.hi``.
 
+    The displacement of a pair is ``(pos_hi - pos_lo) + (lo_hi - lo_lo)`` of the
+    float-pair positions (minimum image when periodic): exact in its first
+    term for neighbours, rounded once at the scale of the separation.
     Returns ``force`` and ``torque`` (:class:`V3`, ``(N,)``), the new pair
-    history, the number of touching pairs and the largest overlap / smaller
-    radius.
+    history (``(P,)``), the number of touching pairs and the largest overlap /
+    smaller radius.
     """
+    lo, hi = nbrs.lo, nbrs.hi
     n = particles.radius.shape[0]
     valid = hi < n
     a = particles.take(jnp.minimum(lo, n - 1))
@@ -128,8 +132,7 @@ def wall_forces(
     time,
     dt,
     particles: Particles,
-    wall_p: Array,
-    wall_w: Array,
+    nbrs: NeighborList,
     hist: ContactHistory,
 ):
     """Force and torque (:class:`V3`, ``(N,)``) from the particle-wall list ``(Q,)``.
@@ -137,6 +140,7 @@ def wall_forces(
     The wall is a neighbour of infinite mass and radius; the contact point is
     on the wall surface, so the lever arm is the centre's distance to it.
     """
+    wall_p, wall_w = nbrs.wall_p, nbrs.wall_w
     n = particles.radius.shape[0]
     if walls.count == 0:
         zero = particles.pos * 0.0

@@ -106,17 +106,16 @@ def accelerations(state: State, params: Params, system: System, vel, spin, time,
 def contact_forces(state: State, params: Params, system: System, vel, spin, time):
     """Contact + wall force and torque ``(N, 3)`` on every particle (torque about its centre)."""
     particles = Particles.of(state, vel, spin)
-    dt = params.dt
+    dt, model = params.dt, system.model
     with jax.named_scope("contacts"):
         f_p, t_p, h_p, n_p, ov_p = pair_forces(
-            system.model, system.neighbors, params.material, dt, particles,
-            state.nbrs.lo, state.nbrs.hi, state.contacts.pairs,
+            model, system.neighbors, params.material, dt, particles, state.nbrs,
+            state.contacts.pairs,
         )  # fmt: skip
     with jax.named_scope("walls"):
         f_w, t_w, h_w, n_w, ov_w = wall_forces(
-            system.model, params.walls, time, dt, particles,
-            state.nbrs.wall_p, state.nbrs.wall_w, state.contacts.walls,
-        )  # fmt: skip
+            model, params.walls, time, dt, particles, state.nbrs, state.contacts.walls
+        )
     force = (f_p + f_w).stack(axis=1)
     torque = (t_p + t_w).stack(axis=1)
     diag = Diagnostics(

@@ -190,3 +190,29 @@ def test_advance_raises_on_overflow_and_on_nan_unless_told_not_to():
 
 def _height(state):
     return state.pos[:, 2]
+
+
+def _fast_cloud():
+    rng = np.random.default_rng(0)
+    grid = np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    pos = 3.0 * (grid - grid.mean(0)) + rng.uniform(-0.3, 0.3, grid.shape)
+    vel = 0.05 * rng.normal(size=pos.shape)
+    return jd.Simulation.create(
+        pos, 1.0, masses=1.0, velocities=vel, material=jd.Material(k_n=2e4, e_n=0.5),
+        dt=1e-3, G=1.0, self_gravity=jd.Gravity(method="fast", margin=0.01),
+    )  # fmt: skip
+
+
+def test_resume_with_the_gravity_tree_is_bit_for_bit(tmp_path):
+    """The tree's plan is not stored in snapshots; the driver rebuilds it after every
+    snapshot, as a resume does, so the resumed run equals the uninterrupted one (before:
+    the uninterrupted run kept a plan built earlier, and the two parted)."""
+    full = _fast_cloud().run(600, save_every=200, writer=jd.Output(tmp_path / "a"),
+                             progress=False)  # fmt: skip
+    _fast_cloud().run(400, save_every=200, writer=jd.Output(tmp_path / "b"), progress=False)
+    back, _ = jd.resume(tmp_path / "b")
+    assert int(back.state.step_count) == 400
+    back = back.run(200, save_every=200, writer=jd.Output(tmp_path / "b", resume=True),
+                    progress=False)  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(back.state.pos), np.asarray(full.state.pos))
+    np.testing.assert_array_equal(np.asarray(back.state.vel), np.asarray(full.state.vel))

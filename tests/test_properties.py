@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -103,10 +104,15 @@ def test_law_respects_its_caps(
 CFG = NeighborConfig(capacity=1, pair_capacity=1, wall_capacity=1, skin=0.0, cell_size=1.0)
 
 
+class _Pair(NamedTuple):  # the part of a NeighborList the pair law reads
+    lo: jax.Array
+    hi: jax.Array
+
+
 @functools.partial(jax.jit, static_argnums=0)
 def _pair(model, mat, dt, particles, hist):
-    lo, hi = jnp.array([0]), jnp.array([1])
-    return pair_forces(model, CFG, mat, dt, particles, lo, hi, hist)
+    lists = _Pair(jnp.array([0]), jnp.array([1]))
+    return pair_forces(model, CFG, mat, dt, particles, lists, hist)
 
 
 @given(
