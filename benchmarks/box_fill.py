@@ -92,6 +92,7 @@ def aggregate_ms(sim, repeats: int, dt: float = DT) -> float:
             torque = None if sy.rotation.method == "splitting" else bb.torque
             q, w = rotate_bodies(bb.quat, bb.w_body, torque, bb.inertia, dt, sy.rotation)
             pos, vel, spin, arm = member_motion(bb, st.body, bb.com, bb.vel, q, bb.spin())
+            pos = pos[0] if isinstance(pos, tuple) else pos  # float pair (pos, pos_lo)
             f, t = body_sums(pos, spin, arm, st.body, bb.count, sy.naive_reduction)
             # every result feeds the next iteration, so nothing is dead or hoisted
             bb = dataclasses.replace(

@@ -187,6 +187,10 @@ def _step_bodies(state: State, params: Params, system: System, field_step) -> St
             dt,
             system.rotation,
         )
+        # Materialise the rotation once: XLA's CPU backend would otherwise fuse the
+        # solver step into each of the members' many consumers and repeat it there
+        # (measured on the settled cubes: 3.6 ms a step against 2.7 ms).
+        quat, w_rot, com, com_lo = jax.lax.optimization_barrier((quat, w_rot, com, com_lo))
     time = state.time + dt
     spin_pred = quat_rotate(quat, w_rot + spin_from_momentum(b, quat, half * b.torque))
     pos, v_pred, w_pred, arm = member_motion(

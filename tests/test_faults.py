@@ -36,6 +36,7 @@ def _cli(*args, cwd):
     return subprocess.run([*CLI, *args], capture_output=True, text=True, cwd=cwd)
 
 
+@pytest.mark.slow  # three command-line runs: 30 s
 def test_cli_resume_keeps_float64_and_refuses_contradictions(tmp_path, x64):
     """Started in float64, resumed with the README's command (no --dtype): it goes on
     in float64 (before: float32, 2e-5 m off) and equals the uninterrupted run bit for
@@ -61,6 +62,7 @@ def test_cli_resume_keeps_float64_and_refuses_contradictions(tmp_path, x64):
     assert not (part / "snap_00000400.h5").exists()
 
 
+@pytest.mark.slow  # a killed subprocess run and two more: 30 s
 def test_kill_while_writing_a_snapshot_loses_nothing(tmp_path):
     """SIGKILL while the snapshot of step 200 is being written (its temp file is
     complete but not yet renamed): snapshots 0 and 100 stay readable, no snapshot
@@ -216,3 +218,35 @@ def test_resume_with_the_gravity_tree_is_bit_for_bit(tmp_path):
                     progress=False)  # fmt: skip
     np.testing.assert_array_equal(np.asarray(back.state.pos), np.asarray(full.state.pos))
     np.testing.assert_array_equal(np.asarray(back.state.vel), np.asarray(full.state.vel))
+
+
+def _fake_run_folder(tmp_path, dtype="float64"):
+    """A folder whose one snapshot holds only the run's metadata (no arrays)."""
+    folder = tmp_path / "run"
+    folder.mkdir()
+    settings = {"n": 60, "seed": 0, "dtype": dtype, "steps": 200, "spacing": 0.012}
+    attrs = {
+        "scenario": {"name": "box-fill", "settings": settings, "save_every": 100},
+        "jaxdem": {"format": "jaxdem-snapshot-1", "dtype": dtype},
+    }
+    _io.write_snapshot(folder / "snap_00000200.h5", {}, attrs)
+    return folder
+
+
+def test_resume_refuses_contradicting_options_before_starting(tmp_path, capsys):
+    from jaxdem._cli import main
+
+    folder = _fake_run_folder(tmp_path)
+    code = main(["run", "box-fill", "--resume", str(folder), "--dtype", "float32", "--n", "60"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--dtype float32 contradicts" in err and "--dtype float64" in err
+    code = main(["run", "box-fill", "--resume", str(folder), "--save-every", "50"])
+    assert code == 2 and "--save-every 50 contradicts" in capsys.readouterr().err
+
+
+def test_float64_snapshot_is_not_truncated_to_float32(tmp_path):
+    folder = _fake_run_folder(tmp_path)
+    if jax.config.read("jax_enable_x64"):
+        pytest.skip("x64 is on in this process")
+    with pytest.raises(jd.InputError, match="holds a float64 simulation but JAX's 64-bit"):
+        jd.resume(folder)

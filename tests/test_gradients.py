@@ -191,29 +191,40 @@ def test_pathwise_derivative_at_contact_exit_is_the_trend(x64, onset):
         assert abs(pathwise / secant - 1) > 1e-2, (pathwise, secant)
 
 
-def test_rolling_follows_mu_r_set_after_creation(x64):
-    """Created with mu_r = 0 (rolling was static structure: off), then mu_r set to 0.1:
-    the rolling resistance acts (the ball slows down), and d(distance)/d(mu_r) at
-    mu_r = 0 is the one-sided slope, not 0. An explicit rolling=False refuses it."""
+def _rolling_ball(**kw):
     r, rho, k = 0.005, 2500.0, 2e4
     mat = jd.Material(k_n=k, e_n=0.5, mu_s=0.5, mu_r=0.0)
     m = 4 / 3 * np.pi * rho * r**3
-    z = r - m * 9.81 / k
     floor = jd.plane((0, 0, 0), (0, 0, 1), mat)
-    args = dict(density=rho, material=mat, walls=floor, gravity=(0, 0, -9.81),
-                velocities=[[0.2, 0, 0]], spins=[[0, 0.2 / r, 0]], dt=2e-5)  # fmt: skip
-    sim = jd.Simulation.create([[0, 0, z]], r, **args)
+    return jd.Simulation.create(
+        [[0, 0, r - m * 9.81 / k]], r, density=rho, material=mat, walls=floor,
+        gravity=(0, 0, -9.81), velocities=[[0.2, 0, 0]], spins=[[0, 0.2 / r, 0]], dt=2e-5, **kw,
+    )  # fmt: skip
 
-    def distance(mu_r):
-        p = jd.set_param(sim.params, "mu_r", mu_r)
-        return jd.advance(jd.Simulation(sim.state, p, sim.system), 2000).state.pos[0, 0]
 
-    free, resisted = float(distance(0.0)), float(distance(0.1))
+def _distance(sim, mu_r, steps):
+    p = jd.set_param(sim.params, "mu_r", mu_r)
+    return jd.advance(jd.Simulation(sim.state, p, sim.system), steps).state.pos[0, 0]
+
+
+def test_rolling_follows_mu_r_set_after_creation(x64):
+    """Created with mu_r = 0 (rolling used to be static structure: off for good),
+    then mu_r set to 0.1: the rolling resistance acts (the ball rolls less far).
+    An explicit rolling=False refuses a nonzero mu_r."""
+    sim = _rolling_ball()
+    free, resisted = float(_distance(sim, 0.0, 2000)), float(_distance(sim, 0.1, 2000))
     assert resisted < free - 1e-4, (free, resisted)  # observed 8.00 mm against 7.72 mm
-    slope = float(jax.grad(distance)(0.0))
-    one_sided = (float(distance(1e-6)) - free) / 1e-6
-    assert slope < 0 and abs(slope / one_sided - 1) < 1e-3, (slope, one_sided)
-    off = jd.Simulation.create([[0, 0, z]], r, **args, rolling=False)
+    off = _rolling_ball(rolling=False)
     with_mu_r = jd.Simulation(off.state, jd.set_param(off.params, "mu_r", 0.1), off.system)
     with pytest.raises(jd.InputError, match="rolling term is switched off"):
         jd.advance(with_mu_r, 10)
+
+
+@pytest.mark.slow  # a reverse pass over 2000 steps: 30 s on a cold cache
+def test_gradient_with_respect_to_mu_r_at_zero_is_not_zero(x64):
+    """Traced parameters switch the rolling term on: d(distance)/d(mu_r) at mu_r = 0
+    is the one-sided slope of the full law (before: exactly 0)."""
+    sim = _rolling_ball()
+    slope = float(jax.grad(lambda mu: _distance(sim, mu, 2000))(0.0))
+    one_sided = (float(_distance(sim, 1e-6, 2000)) - float(_distance(sim, 0.0, 2000))) / 1e-6
+    assert slope < 0 and abs(slope / one_sided - 1) < 1e-3, (slope, one_sided)

@@ -163,6 +163,7 @@ def _template():
     return _collision_sim([0.01, 0.01], [0.01, 0.01], v, [[0, 0, 0], [0, 0, 0]], mat)
 
 
+@pytest.mark.slow  # 60 collisions through the whole step: 40 s
 @given(
     mat=material.filter(lambda p: p["e_n"] <= 0.9), r=st.tuples(finite(0.005, 0.02),
     finite(0.005, 0.02)), m=st.tuples(finite(1e-3, 0.1), finite(1e-3, 0.1)),
