@@ -29,7 +29,14 @@ from . import _floatpair as fp
 from ._errors import InputError
 from ._rigid import quat_rotate, quat_rotate_inverse
 
-__all__ = ["Bodies", "bodies_from_members", "member_motion", "body_sums"]
+__all__ = [
+    "Bodies",
+    "bodies_from_members",
+    "mass_properties",
+    "contact_inertia",
+    "member_motion",
+    "body_sums",
+]
 
 
 class Bodies(eqx.Module):
@@ -88,6 +95,56 @@ def _quat_from_matrix(r: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q)
 
 
+def mass_properties(pos, mass, radius, body):
+    """Mass ``(B,)``, centre of mass ``(B, 3)`` and inertia tensor ``(B, 3, 3)`` of
+    bodies of solid spheres, in float64 NumPy: ``sum m [(2/5 s^2 + |d|^2) 1 - d d^T]``.
+    """
+    b = int(body.max()) + 1
+    m_b = np.bincount(body, mass, b)
+    com = np.stack([np.bincount(body, mass * pos[:, k], b) for k in range(3)], 1) / m_b[:, None]
+    d = pos - com[body]
+    inertia = np.zeros((b, 3, 3))
+    own = 0.4 * mass * radius**2 + np.sum(d * d, axis=1) * mass
+    np.add.at(
+        inertia,
+        body,
+        own[:, None, None] * np.eye(3) - mass[:, None, None] * d[:, :, None] * d[:, None, :],
+    )
+    return m_b, com, inertia
+
+
+def contact_inertia(pos, mass, radius, body) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Lower bounds, per member sphere, on how heavy its body feels at a contact.
+
+    A force ``F`` along ``e`` at a point ``rho`` from the centre of mass of a
+    rigid body (mass ``M``, inertia ``I``) accelerates that point along ``e``
+    by ``F / m_eff`` with ``1 / m_eff = 1 / M + (rho x e)^T I^-1 (rho x e)``.
+    A normal force passes through the member's centre (``rho = d``, its
+    offset), so ``m_normal`` bounds ``m_eff`` over all directions with the
+    largest eigenvalue ``L`` of ``[d]x^T I^-1 [d]x``. A tangential force acts
+    at the surface, ``rho = d + s n``; the triangle inequality in the
+    ``I^-1`` norm bounds its term by ``(sqrt(L) + s / sqrt(I_min))^2``.
+    ``moment`` is the smallest principal moment ``I_min``, which a rolling or
+    twisting couple turns. A free sphere gives ``(m, m / 3.5, 2/5 m s^2)``.
+
+    Returns:
+        ``(m_normal, m_tangential, moment)``, each ``(N,)`` [kg, kg, kg m^2].
+    """
+    pos, mass, radius = (np.asarray(a, np.float64) for a in (pos, mass, radius))
+    body = np.asarray(body)
+    m_b, com, inertia = mass_properties(pos, mass, radius, body)
+    inv = np.linalg.inv(inertia)[body]
+    d = pos - com[body]
+    cross = np.zeros((d.shape[0], 3, 3))
+    cross[:, 0, 1], cross[:, 0, 2], cross[:, 1, 2] = -d[:, 2], d[:, 1], -d[:, 0]
+    cross -= np.swapaxes(cross, 1, 2)
+    lever = np.linalg.eigvalsh(np.swapaxes(cross, 1, 2) @ inv @ cross)[:, -1]
+    moment = np.linalg.eigvalsh(inertia)[:, 0][body]
+    surface = (np.sqrt(lever) + radius / np.sqrt(moment)) ** 2
+    m_body = m_b[body]
+    return 1.0 / (1.0 / m_body + lever), 1.0 / (1.0 / m_body + surface), moment
+
+
 def bodies_from_members(pos, vel, spin, mass, radius, body, dtype) -> Bodies:
     """Bodies from their member spheres (physics.md Sect. 1), in float64 NumPy.
 
@@ -103,17 +160,9 @@ def bodies_from_members(pos, vel, spin, mass, radius, body, dtype) -> Bodies:
     b = int(body.max()) + 1
     if set(np.unique(body)) != set(range(b)):
         raise InputError("body_ids must be the integers 0 .. B-1, each used at least once.")
-    m_b = np.bincount(body, mass, b)
-    com = np.stack([np.bincount(body, mass * pos[:, k], b) for k in range(3)], 1) / m_b[:, None]
+    m_b, com, inertia = mass_properties(pos, mass, radius, body)
     v_b = np.stack([np.bincount(body, mass * vel[:, k], b) for k in range(3)], 1) / m_b[:, None]
     d = pos - com[body]
-    inertia = np.zeros((b, 3, 3))
-    own = 0.4 * mass * radius**2 + np.sum(d * d, axis=1) * mass
-    np.add.at(
-        inertia,
-        body,
-        own[:, None, None] * np.eye(3) - mass[:, None, None] * d[:, :, None] * d[:, None, :],
-    )
     ang = np.zeros((b, 3))
     np.add.at(
         ang,

@@ -235,7 +235,7 @@ def repose_case(
     experiments: int | None = None,
     grid: tuple = (2, 2, 4),
     shape: str = "tetrahedron",
-    steps: int = 5000,
+    steps: int = 10_000,
     rel_step: float = 0.1,
     offset: float = 0.3,
     progress: bool = False,
@@ -246,7 +246,8 @@ def repose_case(
     A column of ``grid`` randomly turned ``shape`` aggregates (5 mm member
     spheres, 2500 kg/m^3, ``k_n`` = 5e4 N/m so that overlaps stay below 3%,
     ``e_n`` = 0.1) collapses onto a floor and settles for ``steps`` steps of
-    0.1 ms (by 0.5 s no grain moves faster than 3 cm/s). The friction
+    0.05 ms (by 0.5 s no grain moves faster than 3 cm/s; the step is within the
+    stability limit of the lightest rigid contact, see jaxdem._checks). The friction
     coefficient (grains and floor) sets how far the column spreads. The
     measurement is the mean over ``experiments`` random columns (default
     ``members``) of the settled heap's mean grain height and RMS radius;
@@ -263,7 +264,7 @@ def repose_case(
     default column (measured: std 0.0195 with 32 and 32), so two standard
     deviations inside 2% of ``mu_s = 0.3`` take about 1400 columns each.
     """
-    radius, dt = 0.005, 1e-4
+    radius, dt = 0.005, 5e-5
     grain = _shapes.get_shape(shape, radius=radius)
     experiments = members if experiments is None else int(experiments)
     if members < 2 or experiments < 2:

@@ -88,15 +88,18 @@ def critical_omega_dt(zeta: float, history: bool = False) -> float:
 
 
 def contact_modes(
-    material, mass, contact_mass, radius, *, wall: bool, rolling: bool, twisting: bool
+    material, felt, contact_mass, radius, *, wall: bool, rolling: bool, twisting: bool
 ):
     """Frequency, damping ratio and kind of each mode of one contact type.
 
     Args:
         material: a :class:`jaxdem.Material` (scalar or per-wall leaves).
-        mass, contact_mass, radius: arrays over the particles [kg, kg, m]:
-            the member sphere's own mass bounds the effective mass of an
-            aggregate's contact from below; ``contact_mass`` sets the dashpots.
+        felt: ``(m_normal, m_tangential, moment)`` over the particles
+            (:func:`jaxdem._bodies.contact_inertia`): how heavy each particle's
+            body feels to a normal force, to a tangential force at its surface,
+            and to a couple [kg, kg, kg m^2].
+        contact_mass, radius: arrays over the particles [kg, m];
+            ``contact_mass`` sets the dashpots.
         wall: a particle on a wall (reduced mass ``m``, ``R* = s``) instead of
             a pair of two such particles (``m / 2``, ``R* = s / 2``).
 
@@ -105,22 +108,18 @@ def contact_modes(
         over particles and materials; ``tau`` is the normal contact duration
         with the law's reduced mass (docs/parameters.md).
     """
-    m = np.asarray(mass, np.float64)[:, None]
+    m_n, m_t, moment = (np.asarray(a, np.float64)[:, None] for a in felt)
     mc = np.asarray(contact_mass, np.float64)[:, None]
     s = np.asarray(radius, np.float64)[:, None]
     leaf = {k: np.atleast_1d(np.asarray(getattr(material, k), np.float64))[None, :]
             for k in ("k_n", "e_n", "k_t", "e_t", "beta")}  # fmt: skip
     red = 1.0 if wall else 0.5
-    mu, mu_c = red * m, red * mc
+    mu, mu_t, mu_c, inertia = red * m_n, red * m_t, red * mc, red * moment
     r_eff = (1.0 if wall else 0.5) * s
-    inertia = red * 0.4 * m * s**2  # reduced moment of inertia of the rotation
     fn, ft = _damping_factor(leaf["e_n"]), _damping_factor(leaf["e_t"])
     k_n, k_t, beta = leaf["k_n"], leaf["k_t"], leaf["beta"]
     c_n = fn * np.sqrt(k_n * mu_c)
     c_t = ft * np.sqrt(k_t / k_n) * np.sqrt(k_n * mu_c)
-    # Tangential: a sliding surface point of a solid sphere moves 7/2 times
-    # faster than its centre under a tangential force (1/m + s^2/I = 3.5/m).
-    mu_t = mu / 3.5
     modes = [
         ("normal", k_n, c_n, mu, False),
         ("tangential", k_t, c_t, mu_t, True),
@@ -144,19 +143,20 @@ def contact_modes(
 
 
 def check_time_step(
-    dt: float, mass, contact_mass, radius, material, wall_material,
+    dt: float, felt, contact_mass, radius, material, wall_material,
     *, rolling: bool, twisting: bool,
 ) -> None:  # fmt: skip
     """Refuse ``dt`` above the stability limit of any contact mode; warn below 10 steps.
 
-    ``mass``, ``contact_mass``, ``radius``: NumPy arrays over the particles.
+    ``felt``, ``contact_mass``, ``radius``: NumPy arrays over the particles
+    (:func:`contact_modes`).
     Pairs are checked when there are two or more particles, walls when
     ``wall_material`` is given (each wall with its own). ``rolling`` and
     ``twisting``: whether those springs are on.
     """
-    mass, cmass, radius = (np.asarray(a, np.float64) for a in (mass, contact_mass, radius))
+    cmass, radius = (np.asarray(a, np.float64) for a in (contact_mass, radius))
     cases = []
-    if mass.shape[0] >= 2:
+    if cmass.shape[0] >= 2:
         cases.append(("particle pairs", material, False))
     if wall_material is not None:
         cases.append(("particle-wall contacts", wall_material, True))
@@ -164,7 +164,7 @@ def check_time_step(
     tau_min = math.inf
     for label, mat, wall in cases:
         modes = contact_modes(
-            mat, mass, cmass, radius, wall=wall, rolling=rolling, twisting=twisting
+            mat, felt, cmass, radius, wall=wall, rolling=rolling, twisting=twisting
         )
         for name, omega, zeta, history, tau in modes:
             limit = critical_omega_dt(round(zeta, 6), history) / omega

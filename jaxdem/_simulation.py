@@ -18,7 +18,7 @@ import numpy as np
 
 from . import _checks as checks
 from . import _neighbors as nb
-from ._bodies import bodies_from_members, member_motion
+from ._bodies import bodies_from_members, contact_inertia, member_motion
 from ._contact import ContactModel
 from ._errors import InputError, JaxdemWarning
 from ._gravity import G_SI, Gravity, PointMasses, build_gravity_plan, point_mass_accelerations
@@ -155,6 +155,10 @@ class ParticleArrays:
         """Mass of each particle's body (its own for a free sphere) [kg]."""
         body_mass = np.bincount(self.body, self.mass)
         return body_mass[self.body]
+
+    def felt_inertia(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """How heavy each particle's rigid body feels at a contact (:func:`contact_inertia`)."""
+        return contact_inertia(self.pos, self.mass, self.radius, self.body)
 
 
 def particle_arrays(
@@ -474,7 +478,7 @@ class Simulation(eqx.Module):
             for switch, name in SWITCHES
         )
         checks.check_time_step(
-            dt, arrays.mass, arrays.contact_mass(), arrays.radius, material, wall_material,
+            dt, arrays.felt_inertia(), arrays.contact_mass(), arrays.radius, material, wall_material,
             rolling=rolling_on, twisting=twisting_on,
         )  # fmt: skip
 

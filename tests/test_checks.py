@@ -11,7 +11,9 @@ import pytest
 from conftest import rollout
 
 import jaxdem as jd
+from jaxdem._bodies import contact_inertia, mass_properties
 from jaxdem._checks import critical_omega_dt
+from jaxdem._shapes import SHAPES
 
 S, RHO, K_N = 0.01, 2700.0, 2.827e5
 MASS = 4.0 / 3.0 * math.pi * RHO * S**3
@@ -92,6 +94,41 @@ def test_stiff_walls_are_checked_too():
     args = dict(density=RHO, material=mat, walls=jd.plane((0, 0, 0), (0, 0, 1), stiff))
     with pytest.raises(jd.InputError, match="particle-wall contacts"):
         jd.Simulation.create([[0.0, 0.0, 2 * S]], S, dt=_tau() / 50, **args)
+
+
+@pytest.mark.parametrize("name", ["sphere", "dumbbell", "tetrahedron", "cube", "diamond"])
+def test_felt_masses_bound_the_rigid_body_from_below(name):
+    """A force along e at rho from the centre of mass accelerates that point as
+    1 / m_eff = 1 / M + (rho x e)^T I^-1 (rho x e). Sampled over 50,000 normal
+    directions (rho = d) and surface points with tangents (rho = d + s n), the
+    smallest m_eff is never below the bounds of contact_inertia; the normal
+    bound is attained (observed to 1e-4; tetrahedron 1.931 m, cube 3.556 m), and
+    for a free sphere the bounds are m and m / 3.5."""
+    shape = SHAPES[name](0.01)
+    s = np.asarray(shape.radii, np.float64)
+    m, body = s**3, np.zeros(len(s), int)
+    m_n, m_t, moment = contact_inertia(shape.offsets, m, s, body)
+    mass, com, inertia = mass_properties(shape.offsets, m, s, body)
+    inv, d = np.linalg.inv(inertia[0]), shape.offsets - com[0]
+    rng = np.random.default_rng(1)
+    n = rng.normal(size=(50_000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    t = np.cross(n, rng.normal(size=n.shape))
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+
+    def felt(rho, e):
+        c = np.cross(rho, e)
+        return 1.0 / np.max(1.0 / mass[0] + np.einsum("ni,ij,nj->n", c, inv, c))
+
+    for k in range(len(s)):
+        normal, tangential = felt(d[k], n), felt(d[k] + s[k] * n, t)
+        assert m_n[k] <= normal * (1 + 1e-9) and normal <= m_n[k] * (1 + 1e-4), (normal, m_n[k])
+        assert m_t[k] <= tangential * (1 + 1e-9), (tangential, m_t[k])
+        assert moment[k] <= np.linalg.eigvalsh(inertia[0])[0] * (1 + 1e-12)
+    if name == "sphere":
+        np.testing.assert_allclose(
+            [m_n[0], m_t[0], moment[0]], [m[0], m[0] / 3.5, 0.4 * m[0] * s[0] ** 2]
+        )
 
 
 def test_initial_overlap_beyond_half_a_radius_names_the_pair():

@@ -141,7 +141,7 @@ def test_float32_gradient_through_a_jittered_pile_is_finite():
     pos = 0.01 + 0.0095 * g + np.random.default_rng(0).uniform(-1e-3, 1e-3, g.shape)
     sim = jd.Simulation.create(
         pos, 0.004, density=2500.0, material=mat, walls=jd.box((0, 0, 0), (0.05, 0.05, 1), mat),
-        gravity=(0, 0, -9.81), dt=5e-5, dtype=np.float32,
+        gravity=(0, 0, -9.81), dt=2e-5, dtype=np.float32,
     )  # fmt: skip
 
     def f(x):
