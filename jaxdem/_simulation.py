@@ -478,8 +478,8 @@ class Simulation(eqx.Module):
             for switch, name in SWITCHES
         )
         checks.check_time_step(
-            dt, arrays.felt_inertia(), arrays.contact_mass(), arrays.radius, material, wall_material,
-            rolling=rolling_on, twisting=twisting_on,
+            dt, arrays.felt_inertia(), arrays.contact_mass(), arrays.radius, material,
+            wall_material, rolling=rolling_on, twisting=twisting_on,
         )  # fmt: skip
 
         # 2. Build: arrays, bodies, lists (compiled), then the checks that need them.
