@@ -55,6 +55,9 @@ _EXPORTS = {
     "rebound_case": "_cases",
     "runout_case": "_cases",
     "repose_case": "_cases",
+    # rubble piles
+    "BulkShape": "_bulk",
+    "bulk_shape": "_bulk",
     # gravity
     "Gravity": "_gravity",
     "PointMasses": "_gravity",
@@ -101,6 +104,7 @@ def __dir__():
 
 
 if TYPE_CHECKING:  # for type checkers and IDEs
+    from ._bulk import BulkShape, bulk_shape
     from ._calibrate import Calibration, Interval, Positive, Unbounded, calibrate
     from ._cases import Case, rebound_case, runout_case
     from ._checkpoint import load_simulation, save_simulation
