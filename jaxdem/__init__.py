@@ -58,6 +58,12 @@ _EXPORTS = {
     # rubble piles
     "BulkShape": "_bulk",
     "bulk_shape": "_bulk",
+    "Encounter": "_system",
+    "load_pile": "_piles",
+    "pile_at_rest": "_piles",
+    "with_spin_up": "_piles",
+    "with_encounter": "_piles",
+    "flyby": "_piles",
     # gravity
     "Gravity": "_gravity",
     "PointMasses": "_gravity",
@@ -137,9 +143,10 @@ if TYPE_CHECKING:  # for type checkers and IDEs
     from ._material import Material, contact_duration, damping_coefficient
     from ._neighbors import NeighborConfig, NeighborList
     from ._output import Output, resume
+    from ._piles import flyby, load_pile, pile_at_rest, with_encounter, with_spin_up
     from ._runner import advance, run, trajectory
     from ._scenarios._driver import run_scenario
     from ._simulation import Simulation, make_state
     from ._state import State
-    from ._system import Params, System
+    from ._system import Encounter, Params, System
     from ._walls import Walls, box, no_walls, plane

@@ -34,7 +34,15 @@ __all__ = ["save_simulation", "load_simulation", "system_to_json", "system_from_
 FORMAT = "jaxdem-snapshot-1"
 # Leaves added after the format was fixed: snapshots written before them load
 # with zeros there (the low parts of float-pair positions).
-_ADDED_LATER = ("state/pos_lo", "state/bodies/com_lo")
+_ADDED_LATER = {  # datasets of later formats, and their values in older snapshots
+    "state/pos_lo": 0.0,
+    "state/bodies/com_lo": 0.0,
+    "params/spin_up": 0.0,
+    "params/encounter/GM": 0.0,
+    "params/encounter/q": 1.0,
+    "params/encounter/v_inf": 1.0,
+    "params/encounter/t_peri": 0.0,
+}
 
 
 def _name(path) -> str:
@@ -60,6 +68,8 @@ def system_to_json(system: System) -> dict:
         "rotation": dataclasses.asdict(system.rotation),
         "naive_reduction": system.naive_reduction,
         "gravity": None if system.gravity is None else dataclasses.asdict(system.gravity),
+        "spin_up": system.spin_up,
+        "tidal": system.tidal,
     }
 
 
@@ -73,6 +83,8 @@ def system_from_json(data: dict) -> System:
         rotation=RotationSolver(**data.get("rotation", {})),
         naive_reduction=bool(data.get("naive_reduction", False)),
         gravity=None if data.get("gravity") is None else Gravity(**data["gravity"]),
+        spin_up=bool(data.get("spin_up", False)),
+        tidal=bool(data.get("tidal", False)),
     )
 
 
@@ -171,7 +183,7 @@ def load_simulation(path) -> tuple[Simulation, dict]:
         for p, leaf in flat:
             key = f"{prefix}/{_name(p)}"
             if key not in arrays and key in _ADDED_LATER:
-                arrays[key] = np.zeros(np.shape(leaf), np.asarray(leaf).dtype)
+                arrays[key] = np.full(np.shape(leaf), _ADDED_LATER[key], np.asarray(leaf).dtype)
             if key not in arrays:
                 raise InputError(f"{path}: missing dataset {key!r}; the file is incomplete.")
             leaves.append(jnp.asarray(arrays[key]))

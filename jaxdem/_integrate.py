@@ -23,8 +23,10 @@ from ._forces import Particles, pair_forces, wall_forces
 from ._gravity import gravity_accelerations, point_mass_accelerations, point_mass_field
 from ._gravity_fast import fast_accelerations
 from ._rigid import quat_rotate, rotate_bodies
+from ._spinup import spin_up_kick
 from ._state import Contacts, Diagnostics, State
 from ._system import Params, System, resolved
+from ._tidal import hyperbolic_orbit, tidal_acceleration
 
 __all__ = ["step", "impulse_step", "accelerations", "gravity_field", "wrap_periodic"]
 
@@ -88,6 +90,22 @@ def _points_acc(state: State, params: Params):
     return point_mass_accelerations(state.points, state.pos, state.mass, params.G, params.softening)
 
 
+def external_acceleration(state: State, params: Params, system: System):
+    """Uniform gravity ``(3,)``, or ``(N, 3)`` with the tidal field of a flyby.
+
+    With ``system.tidal`` the particles are in the free-falling frame of the
+    encounter (:mod:`jaxdem._tidal`); its clock is ``step_count * dt`` (exact
+    over any number of steps, unlike an accumulated time), measured from the
+    pericentre passage at ``encounter.t_peri``.
+    """
+    if not system.tidal:
+        return params.gravity
+    enc = params.encounter
+    clock = state.step_count.astype(state.pos.dtype) * params.dt - enc.t_peri
+    centre = hyperbolic_orbit(enc.GM, enc.q, enc.v_inf, clock)[0]
+    return params.gravity + tidal_acceleration(state.pos + state.pos_lo, centre, enc.GM)
+
+
 def accelerations(state: State, params: Params, system: System, vel, spin, time, field=None):
     """Contact + wall + uniform gravity (+ ``field``) accelerations at ``state.pos``.
 
@@ -97,7 +115,7 @@ def accelerations(state: State, params: Params, system: System, vel, spin, time,
     one carried over one step of ``params.dt``.
     """
     force, torque, contacts, diag = contact_forces(state, params, system, vel, spin, time)
-    acc = force / state.mass[:, None] + params.gravity
+    acc = force / state.mass[:, None] + external_acceleration(state, params, system)
     if field is not None:
         acc = acc + field
     return acc, torque / state.inertia[:, None], contacts, diag
@@ -154,15 +172,17 @@ def _neighbors_stage(state: State, moved, time, params: Params, system: System):
                 return jax.tree.map(lambda a, b: jnp.where(rebuild, a, b), fresh, keep)
 
             nbrs, contacts = jax.lax.cond(anyone, where_needed, lambda: keep)
-    return dataclasses.replace(state, pos=pos, pos_lo=pos_lo, nbrs=nbrs, contacts=contacts)
+    return dataclasses.replace(
+        state, pos=pos, pos_lo=pos_lo, nbrs=nbrs, contacts=contacts,
+        step_count=state.step_count + 1,
+    )  # fmt: skip
 
 
 def body_forces(state: State, params: Params, system: System, vel, spin, time, arm, field=None):
     """Net force (gravity, and ``field`` if given, included) and torque about every COM."""
     force, torque, contacts, diag = contact_forces(state, params, system, vel, spin, time)
-    force = force + state.mass[:, None] * (
-        params.gravity if field is None else params.gravity + field
-    )
+    external = external_acceleration(state, params, system)
+    force = force + state.mass[:, None] * (external if field is None else external + field)
     with jax.named_scope("body_sums"):
         f, t = body_sums(force, torque, arm, state.body, state.bodies.count, system.naive_reduction)
     return f, t, contacts, diag
@@ -215,7 +235,6 @@ def _step_bodies(state: State, params: Params, system: System, field_step) -> St
         acc=(force * inv_m)[state.body],
         ang_acc=jnp.zeros_like(w_i),
         time=time,
-        step_count=state.step_count + 1,
         contacts=contacts,
         diagnostics=diag,
         bodies=bodies,
@@ -265,7 +284,6 @@ def _step(state: State, params: Params, system: System, inline: bool) -> State:
             acc=acc,
             ang_acc=ang_acc,
             time=time,
-            step_count=state.step_count + 1,
             contacts=contacts,
             diagnostics=diag,
         )
@@ -274,6 +292,9 @@ def _step(state: State, params: Params, system: System, inline: bool) -> State:
             acc_p = _points_acc(new, params)
             pts = dataclasses.replace(points, vel=points.vel + half * acc_p, acc=acc_p)
         new = dataclasses.replace(new, points=pts)
+    if system.spin_up:
+        with jax.named_scope("spin_up"):
+            new = spin_up_kick(new, params.spin_up * dt)
     return new
 
 

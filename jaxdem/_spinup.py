@@ -39,18 +39,15 @@ def pile_frame(state: State) -> tuple[Array, Array, Array]:
     return com_hi + shift, v_com, inertia
 
 
-def spin_up_kick(state: State, axis, dL) -> State:
-    """Add angular momentum ``dL`` [kg m^2/s] along the unit vector ``axis`` about
-    the centre of mass, as a rigid-rotation increment of the whole pile."""
+def spin_up_kick(state: State, dL) -> State:
+    """Add angular momentum ``dL`` ``(3,)`` [kg m^2/s] about the centre of mass, as a
+    rigid-rotation increment of the whole pile."""
     com, _, inertia = pile_frame(state)
-    axis = jnp.asarray(axis, state.pos.dtype)
-    dw = jnp.linalg.solve(inertia, dL * axis)
+    dw = jnp.linalg.solve(inertia, jnp.asarray(dL, state.pos.dtype))
     b = state.bodies
     if b is None:
         d = (state.pos - com) + state.pos_lo
-        return dataclasses.replace(
-            state, vel=state.vel + jnp.cross(dw, d), spin=state.spin + dw
-        )
+        return dataclasses.replace(state, vel=state.vel + jnp.cross(dw, d), spin=state.spin + dw)
     d_b = (b.com - com) + b.com_lo
     vel = b.vel + jnp.cross(dw, d_b)
     w_body = b.w_body + quat_rotate_inverse(b.quat, jnp.broadcast_to(dw, b.w_body.shape))

@@ -23,7 +23,7 @@ from ._neighbors import NeighborConfig
 from ._rigid import RotationSolver
 from ._walls import Walls, no_walls
 
-__all__ = ["System", "Params", "resolved"]
+__all__ = ["System", "Params", "Encounter", "resolved"]
 
 
 def _as_float(x):
@@ -41,6 +41,9 @@ class System(eqx.Module):
             over all particles (O(N x B)) instead of segment sums.
         gravity: :class:`jaxdem.Gravity` (self-gravity, point masses, how
             often the field is evaluated), or ``None``: uniform gravity only.
+        spin_up: apply ``Params.spin_up`` every step (:mod:`jaxdem._spinup`).
+        tidal: integrate in the free-falling frame of ``Params.encounter``
+            (:mod:`jaxdem._tidal`): every particle feels the planet's tidal field.
         ensemble_axis: name of the ``vmap`` axis of an ensemble
             (:class:`jaxdem.Ensemble` sets it), or ``None``. With it, the
             neighbour-list rebuild is decided for all members at once (one
@@ -53,7 +56,26 @@ class System(eqx.Module):
     rotation: RotationSolver = RotationSolver()
     naive_reduction: bool = eqx.field(default=False, static=True)
     gravity: Gravity | None = None
+    spin_up: bool = eqx.field(default=False, static=True)
+    tidal: bool = eqx.field(default=False, static=True)
     ensemble_axis: str | None = eqx.field(default=None, static=True)
+
+
+class Encounter(eqx.Module):
+    """A planet's flyby on a hyperbolic orbit, seen from the pile (:mod:`jaxdem._tidal`).
+
+    Attributes:
+        GM: the planet's gravitational parameter [m^3/s^2].
+        q: pericentre distance of the pile's centre of mass [m].
+        v_inf: speed at infinity [m/s].
+        t_peri: simulated time of the pericentre passage [s] (the frame's
+            clock is ``step_count * dt``).
+    """
+
+    GM: Array = eqx.field(default=0.0, converter=_as_float)
+    q: Array = eqx.field(default=1.0, converter=_as_float)
+    v_inf: Array = eqx.field(default=1.0, converter=_as_float)
+    t_peri: Array = eqx.field(default=0.0, converter=_as_float)
 
 
 class Params(eqx.Module):
@@ -67,6 +89,10 @@ class Params(eqx.Module):
         G: gravitational constant of self-gravity and point masses
             [m^3 kg^-1 s^-2] (SI by default).
         softening: Plummer softening length of the gravitational field [m].
+        spin_up: ``(3,)`` angular momentum added per unit time about the
+            pile's centre of mass, as rigid rotation [kg m^2/s^2] (used with
+            ``System.spin_up``; :mod:`jaxdem._spinup`).
+        encounter: the planet's flyby (used with ``System.tidal``).
     """
 
     material: Material
@@ -75,6 +101,8 @@ class Params(eqx.Module):
     dt: Array = eqx.field(default=1e-5, converter=_as_float)
     G: Array = eqx.field(default=G_SI, converter=_as_float)
     softening: Array = eqx.field(default=0.0, converter=_as_float)
+    spin_up: Array = eqx.field(default=(0.0, 0.0, 0.0), converter=_as_float)
+    encounter: Encounter = eqx.field(default_factory=Encounter)
 
 
 def _values(leaves):

@@ -43,7 +43,7 @@ def test_kick_adds_exactly_dL_and_no_momentum(dtype, aggregates):
     axis = np.array([1.0, 2.0, 2.0]) / 3.0
     l0, p0 = _momenta(sim.state)
     dL = 3e-9
-    kicked = jax.jit(spin_up_kick)(sim.state, axis, dL)
+    kicked = jax.jit(spin_up_kick)(sim.state, dL * axis)
     l1, p1 = _momenta(kicked)
     scale = np.linalg.norm(l0) + dL
     tol = 1e-12 if dtype == "float64" else 1e-5
@@ -73,7 +73,7 @@ def test_rigid_pile_period_follows_L_over_I(x64):
     kick = jax.jit(spin_up_kick)
     periods = []
     for k in range(1, 51):
-        sim = jd.Simulation(kick(sim.state, axis, dL), sim.params, sim.system)
+        sim = jd.Simulation(kick(sim.state, dL * axis), sim.params, sim.system)
         sim = jd.advance(sim, 20)
         periods.append(jd.bulk_shape(sim).period / (2 * math.pi * i3 / (k * dL)))
     np.testing.assert_allclose(periods, 1.0, rtol=1e-9)
