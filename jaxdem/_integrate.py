@@ -211,7 +211,7 @@ def _step_bodies(state: State, params: Params, system: System, field_step) -> St
         # solver step into each of the members' many consumers and repeat it there
         # (measured on the settled cubes: 3.6 ms a step against 2.7 ms).
         quat, w_rot, com, com_lo = jax.lax.optimization_barrier((quat, w_rot, com, com_lo))
-    time = state.time + dt
+    time, time_lo = fp.add(state.time, state.time_lo, dt)
     spin_pred = quat_rotate(quat, w_rot + spin_from_momentum(b, quat, half * b.torque))
     pos, v_pred, w_pred, arm = member_motion(
         b, state.body, com, vel_half + half * b.force * inv_m, quat, spin_pred, com_lo
@@ -235,6 +235,7 @@ def _step_bodies(state: State, params: Params, system: System, field_step) -> St
         acc=(force * inv_m)[state.body],
         ang_acc=jnp.zeros_like(w_i),
         time=time,
+        time_lo=time_lo,
         contacts=contacts,
         diagnostics=diag,
         bodies=bodies,
@@ -266,7 +267,7 @@ def _step(state: State, params: Params, system: System, inline: bool) -> State:
             vel_half = state.vel + half * state.acc
             spin_half = state.spin + half * state.ang_acc
             pos = wrap_periodic(*fp.add(state.pos, state.pos_lo, dt * vel_half), system)
-            time = state.time + dt
+            time, time_lo = fp.add(state.time, state.time_lo, dt)
         moved = _neighbors_stage(state, pos, time, params, system)
         moved, field = field_step(moved)
         vel_pred = vel_half + half * state.acc
@@ -284,6 +285,7 @@ def _step(state: State, params: Params, system: System, inline: bool) -> State:
             acc=acc,
             ang_acc=ang_acc,
             time=time,
+            time_lo=time_lo,
             contacts=contacts,
             diagnostics=diag,
         )

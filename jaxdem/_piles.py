@@ -47,7 +47,7 @@ def pile_at_rest(sim: Simulation) -> Simulation:
     pos, pos_lo = _recentred(st.pos, st.pos_lo, centre)
     zero = jnp.zeros_like(st.time)
     st = dataclasses.replace(
-        st, pos=pos, pos_lo=pos_lo, vel=st.vel - v_com, time=zero,
+        st, pos=pos, pos_lo=pos_lo, vel=st.vel - v_com, time=zero, time_lo=zero,
         step_count=jnp.zeros_like(st.step_count),
     )  # fmt: skip
     if st.bodies is not None:

@@ -265,6 +265,7 @@ def state_of(a: ParticleArrays) -> State:
         contact_mass=jnp.asarray(mass.astype(dtype)),
         field_acc=jnp.asarray(zero3),
         time=jnp.asarray(0.0, dtype),
+        time_lo=jnp.asarray(0.0, dtype),
         step_count=jnp.asarray(0, jnp.int32),
         nbrs=nb.empty(n, placeholder, 0, dtype),  # sized by Simulation.create
         contacts=initial_history(placeholder, dtype),

@@ -67,7 +67,9 @@ class State(eqx.Module):
         body: ``(N,)`` int32 body id (a free sphere is a body of one).
         contact_mass: ``(N,)`` mass used in the pair's reduced mass for the
             dashpot [kg] (the sphere's own mass for free spheres).
-        time: simulated time [s].
+        time: simulated time [s], rounded to the dtype; ``time_lo`` the rest
+            (a float pair like the positions: float32 ``t += dt`` alone would
+            be 0.8% short after 10^6 steps of 2.5 us).
         step_count: int32 steps taken.
         nbrs: neighbour list (slots, skin reference, overflow flag, counters).
         contacts: contact history (:class:`Contacts`).
@@ -100,6 +102,7 @@ class State(eqx.Module):
     diagnostics: Diagnostics
     field_acc: Array = None
     pos_lo: Array = None
+    time_lo: Array = None
     bodies: object = None
     points: object = None
     gravity_plan: object = None

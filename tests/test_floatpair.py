@@ -90,3 +90,25 @@ def test_resting_column_keeps_every_contact_in_float32(offset):
     m = 4 / 3 * np.pi * RHO * S**3
     bound = 2 * 3 * np.spacing(np.float32(2 * S)) * K_N / m
     assert np.max(np.abs(a32 - a64)) < bound, (a32, a64, bound)
+
+
+def test_time_is_a_float_pair_and_does_not_drift():
+    """float32 ``t += dt`` alone is 0.8% short after 10^6 steps of 2.5 us (each sum
+    rounds at the resolution of t); carried as a float pair the time after 10^5
+    steps equals 10^5 dt to float32 round-off of t itself, while the plain sum is
+    already 1e-4 off."""
+    dt = np.float32(2.5e-6)
+    sim = jd.Simulation.create(
+        [[0.0, 0.0, 0.0]], 0.01, density=1000.0, material=jd.Material(k_n=1e3), dt=float(dt),
+        dtype=np.float32,
+    )  # fmt: skip
+    n = 100_000
+    st = jd.advance(sim, n).state
+    exact = n * float(dt)
+    got = float(st.time) + float(st.time_lo)
+    assert abs(got - exact) <= 1e-7 * exact, (got, exact)
+    assert abs(float(st.time) - exact) <= np.spacing(np.float32(exact))
+    plain = np.float32(0.0)
+    for _ in range(n):
+        plain = np.float32(plain + dt)
+    assert abs(float(plain) - exact) > 1e-4 * exact  # what the pair avoids
