@@ -22,6 +22,8 @@ from pathlib import Path
 from _common import apply_dtype, base_argparser, device_kind, emit, peak_rss_mb
 from box_fill import R, build_sim
 
+_CAPACITIES = ("capacity", "pair_capacity", "wall_capacity", "cell_capacity")
+
 BOX = 0.1  # side of the box-fill box [m] (box_fill.build_sim)
 
 
@@ -61,6 +63,7 @@ def main():
                 step=int(st.step_count), rss_mb=rss_mb(), ke=float(st.kinetic_energy()),
                 outside=int(outside.sum()), max_overlap=float(st.diagnostics.max_overlap),
                 finite=bool(np.isfinite(pos).all()),
+                capacity=tuple(getattr(s.system.neighbors, f) for f in _CAPACITIES),
             )
         )  # fmt: skip
 
@@ -86,6 +89,13 @@ def main():
         "rss_last_mb": round(last["rss_mb"], 1),
         "rss_growth_mb": round(last["rss_mb"] - first["rss_mb"], 1),
         "rss_max_after_first_chunk_mb": round(max(s["rss_mb"] for s in samples), 1),
+        # the shape of any growth: a step (a recompilation after a capacity growth)
+        # or a slope (a leak)
+        "rss_mb_at_fraction": {
+            str(f): round(samples[min(int(f * len(samples)), len(samples) - 1)]["rss_mb"], 1)
+            for f in (0.1, 0.25, 0.5, 0.75, 1.0)
+        },
+        "chunks_recompiled": len({s["capacity"] for s in samples}) - 1,
         "ke_first_j": first["ke"],
         "ke_max_j": max(kes),
         "ke_last_j": last["ke"],
