@@ -119,6 +119,7 @@ def test_aggregate_snapshot_resumes(tmp_path, x64):
     np.testing.assert_array_equal(np.asarray(a.state.pos), np.asarray(b.state.pos))
 
 
+@pytest.mark.slow  # the default suite must stay under 10 min cold; runs in the slow job
 def test_mixed_spheres_and_aggregates_run_under_jit_and_vmap():
     mat = jd.Material(k_n=2.827e5, e_n=0.5, mu_s=0.5)
     rod = shapes.rod(R).place(np.array([0.0, 0.0, 0.02]), shapes.random_quaternions(1, seed=5)[0])

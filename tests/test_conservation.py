@@ -147,6 +147,7 @@ def max_energy_error(sim, total_time, chunk=250):
 
 
 # -- tests -------------------------------------------------------------------------
+@pytest.mark.slow  # the default suite must stay under 10 min cold; runs in the slow job
 def test_momentum_and_angular_momentum_conserved(precision):
     mat = jd.Material(k_n=2e5, e_n=0.5, e_t=0.5, mu_s=0.5, mu_r=0.1, mu_t=0.1)
     sim = make_sim(precision, mat, dt=1e-5)

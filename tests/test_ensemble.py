@@ -111,6 +111,7 @@ def test_replicate_sets_parameters_per_member_and_checks_lengths():
         jd.Ensemble.replicate(sim, **{"material.mu_x": [0.1]})
 
 
+@pytest.mark.slow  # the default suite must stay under 10 min cold; runs in the slow job
 def test_stack_rejects_members_of_different_structure():
     a = _lattice_sim(0)
     with pytest.raises(ValueError, match="same number of particles"):
@@ -190,6 +191,7 @@ def test_sharded_ensemble_on_four_host_devices_equals_unsharded(tmp_path):
     assert out["pos"] <= 1e-7 and out["vel"] <= 1e-5, out
 
 
+@pytest.mark.slow  # the default suite must stay under 10 min cold; runs in the slow job
 def test_sweep_returns_one_outcome_per_value_and_plots(tmp_path):
     import matplotlib
 

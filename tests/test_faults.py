@@ -105,6 +105,7 @@ def test_kill_while_writing_a_snapshot_loses_nothing(tmp_path):
     _same_snapshots(full, part, 300)
 
 
+@pytest.mark.slow  # the default suite must stay under 10 min cold; runs in the slow job
 def test_full_disk_stops_with_a_clear_error_and_keeps_earlier_snapshots(tmp_path, monkeypatch):
     out = tmp_path / "run"
     write = _io.write_snapshot
@@ -164,6 +165,7 @@ def test_nonfinite_wall_force_is_named():
         sim.run(100, progress=False)
 
 
+@pytest.mark.slow  # the default suite must stay under 10 min cold; runs in the slow job
 def test_advance_raises_on_overflow_and_on_nan_unless_told_not_to():
     """advance keeps its capacities: a pair list of one slot overflows when a second
     pair comes near. By default that raises (as a NaN state does); throw=False
@@ -205,6 +207,7 @@ def _fast_cloud():
     )  # fmt: skip
 
 
+@pytest.mark.slow  # the default suite must stay under 10 min cold; runs in the slow job
 def test_resume_with_the_gravity_tree_is_bit_for_bit(tmp_path):
     """The tree's plan is not stored in snapshots; the driver rebuilds it after every
     snapshot, as a resume does, so the resumed run equals the uninterrupted one (before:

@@ -64,6 +64,7 @@ def sim():
         jax.config.update("jax_enable_x64", previous)
 
 
+@pytest.mark.slow  # the default suite must stay under 10 min cold; runs in the slow job
 def test_gradients_match_central_differences(x64, sim):
     f = jax.jit(lambda x: _outcome(sim, x, 2000))
     x0 = jnp.asarray(X0)
@@ -207,6 +208,7 @@ def _distance(sim, mu_r, steps):
     return jd.advance(jd.Simulation(sim.state, p, sim.system), steps).state.pos[0, 0]
 
 
+@pytest.mark.slow  # the default suite must stay under 10 min cold; runs in the slow job
 def test_rolling_follows_mu_r_set_after_creation(x64):
     """Created with mu_r = 0 (rolling used to be static structure: off for good),
     then mu_r set to 0.1: the rolling resistance acts (the ball rolls less far).

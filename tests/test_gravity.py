@@ -225,6 +225,7 @@ def _grazing_pair(every, density=1.0, radius=1.0, dt_per_tdyn=2000):
     return sim, int(round(period / dt))
 
 
+@pytest.mark.slow  # the default suite must stay under 10 min cold; runs in the slow job
 def test_default_kick_rule_keeps_orbits(x64):
     """``Gravity.auto`` (200 kicks per dynamical time): a grazing orbit's phase after 5
     orbits unchanged to 1e-4 rad (measured: 3.4e-5)."""
@@ -279,6 +280,7 @@ def test_point_mass_pulls_and_is_pulled(x64):
     np.testing.assert_allclose(sim.state.points.pos[0, 0], 10 - 0.5 * 0.01, rtol=1e-4)
 
 
+@pytest.mark.slow  # the default suite must stay under 10 min cold; runs in the slow job
 def test_gravity_snapshot_resumes(tmp_path, x64):
     sim = _collapsing_cloud(n=27, every=5)
     sim = dataclasses.replace(sim, state=dataclasses.replace(sim.state, points=None)).run(

@@ -288,6 +288,7 @@ def _tight_and_ample(**tight):
     return cfg0, run, ample
 
 
+@pytest.mark.slow  # the default suite must stay under 10 min cold; runs in the slow job
 def test_overflow_recovery_slots():
     """2 slots per particle at the start (no neighbours yet), 3 needed
     mid-collapse: the driver grows the slots, redoes the chunk, and the run
@@ -492,6 +493,7 @@ def _slip(hist):
     return np.array([hist.slip.x, hist.slip.y, hist.slip.z])
 
 
+@pytest.mark.slow  # the default suite must stay under 10 min cold; runs in the slow job
 def test_history_survives_rebuilds_tiny_vs_large_skin():
     trajs = _sliding_runs()
     big, tiny = trajs["big"], trajs["tiny"]

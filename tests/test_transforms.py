@@ -5,6 +5,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jaxdem as jd
 
@@ -53,6 +54,7 @@ def test_vmap_over_restitution_returns_each_e_n(x64):
     np.testing.assert_allclose(np.asarray(speeds), one_by_one, rtol=1e-12)
 
 
+@pytest.mark.slow  # the default suite must stay under 10 min cold; runs in the slow job
 def test_grad_through_a_frictional_collision_matches_finite_differences(x64):
     sim = _pair(jnp.float64)
     f = lambda e_n, mu: _separation_speed(sim, e_n, mu)  # noqa: E731
