@@ -1,4 +1,4 @@
-"""Box-filling benchmark: the settled 6400-sphere state of the peers (seed Sect. 3.3).
+"""Box-filling benchmark: the peers' settled 6400-sphere state (Marohnic et al. 2023, 3.3).
 
 Starts from ``peers/boxfill/liggghts/states/a_spheres_s2.dump`` (the state
 LIGGGHTS and Yade were timed on), with the parameters of

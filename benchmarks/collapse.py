@@ -1,4 +1,4 @@
-"""Collapse benchmark: a self-gravitating cloud of mixed aggregates (seed Sect. 3.3).
+"""Collapse benchmark: a self-gravitating cloud of mixed aggregates (Marohnic et al. 2023, 3.3).
 
 Builds the ``collapse`` scenario (50 m member spheres, mixed aggregates of
 dumbbells, diamonds, tetrahedra, rods and cubes; 20,000 member spheres by

@@ -1,7 +1,7 @@
-"""Rigid bodies: free spheres and bonded aggregates moved as one (seed Sect. 2.2).
+"""Rigid bodies: free spheres and bonded aggregates moved as one (Marohnic et al. 2023, Sect. 2.2).
 
 Every particle carries the id of its body. Body sums are ``segment_sum`` over
-body ids (static ``num_segments``), never a search (seed Eqs. 4-9):
+body ids (static ``num_segments``), never a search (Marohnic et al. 2023, Eqs. 4-9):
 
     F_A = sum_i F_i,            N_A = sum_i (r_i - r_A) x F_i + T_i
 
@@ -146,7 +146,7 @@ def contact_inertia(pos, mass, radius, body) -> tuple[np.ndarray, np.ndarray, np
 
 
 def bodies_from_members(pos, vel, spin, mass, radius, body, dtype) -> Bodies:
-    """Bodies from their member spheres (physics.md Sect. 1), in float64 NumPy.
+    """Bodies from their member spheres (docs/model.md), in float64 NumPy.
 
     ``body`` ``(N,)`` must hold ids ``0 .. B-1``. Mass, COM and the inertia
     tensor ``sum m [(2/5 s^2 + |d|^2) 1 - d d^T]`` come from the members; the
@@ -207,7 +207,7 @@ def member_motion(bodies: Bodies, body: Array, com, vel, quat, spin_space, com_l
 
 
 def body_sums(force: Array, torque: Array, arm: Array, body: Array, n_bodies: int, naive=False):
-    """Net force and torque about the COM of every body (seed Eqs. 4-9).
+    """Net force and torque about the COM of every body (Marohnic et al. 2023, Eqs. 4-9).
 
     Segment sums over body ids. ``naive=True`` instead finds the members of
     each body by scanning all particles, O(N x B) per step like pkdgrav's

@@ -1,4 +1,4 @@
-"""The soft-sphere contact law, written for one contact (physics.md Sect. 2).
+"""The soft-sphere contact law, written for one contact (docs/model.md).
 
 All functions broadcast over any contact axes; vectors are :class:`V3`
 (three separate component arrays, see ``_vec.py``). The law is evaluated from the side of

@@ -1,6 +1,6 @@
 """Suggest and check contact parameters (k_n, k_t, C_n, dt), after pkdgrav's ``demparams``.
 
-The rules are those of physics.md Sect. 3 (Schwartz, Richardson & Michel 2012,
+The rules are those of docs/parameters.md (Schwartz, Richardson & Michel 2012,
 Granular Matter 14:363, Sects. 2.1 and 2.7):
 
 - kinetic regime: ``k_n = m (v_max / x_max)^2`` with ``x_max = overlap * s``;
@@ -31,8 +31,8 @@ from ._material import Material
 
 __all__ = ["ParameterSuggestion", "ParameterCheck", "suggest_parameters", "check_parameters"]
 
-_MIN_STEPS = 10  # physics.md Sect. 3: tau / 10 at the very least
-_WARN_OVERLAP = 0.03  # physics.md Sect. 3: warn above 3% of the smaller radius
+_MIN_STEPS = 10  # docs/parameters.md: tau / 10 at the very least
+_WARN_OVERLAP = 0.03  # docs/parameters.md: warn above 3% of the smaller radius
 _RULES = {
     "kinetic": "k_n = m (v_max / x_max)^2",
     "pressure": "k_n = P pi s^2 / (phi x_max)",
@@ -205,7 +205,7 @@ def suggest_parameters(
     if not 0.0 < float(overlap) < 0.5:
         raise InputError(
             f"overlap is a fraction of the radius and must lie in (0, 0.5), e.g. 0.01 "
-            f"(got {overlap!r}); overlaps of 50% are fatal (physics.md Sect. 3)."
+            f"(got {overlap!r}); overlaps of 50% are fatal (docs/parameters.md)."
         )
     overlap = np.float64(overlap)
     if not 0.0 < float(packing) <= 1.0:
@@ -343,7 +343,7 @@ class ParameterCheck:
 
 
 def check_parameters(material, radius, mass, dt, v_max=None) -> ParameterCheck:
-    """Check a :class:`jaxdem.Material` and time step against the rules of physics.md Sect. 3.
+    """Check a :class:`jaxdem.Material` and time step against the rules of docs/parameters.md.
 
     Args:
         material: the contact parameters; array-valued ``k_n``/``e_n`` (walls) are

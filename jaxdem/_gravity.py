@@ -14,7 +14,7 @@ method=...)``, with interchangeable backends chosen by name:
   (structure of arrays): on XLA's CPU backend that vectorises about 3x better
   than an ``(N, 3)`` layout.
 
-Every backend works under ``jit``, ``vmap`` and ``grad`` (physics.md Sect. 6).
+Every backend works under ``jit``, ``vmap`` and ``grad`` (docs/model.md).
 """
 
 from __future__ import annotations

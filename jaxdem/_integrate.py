@@ -2,7 +2,7 @@
 
 ``step(state, params, system) -> state`` is pure and jit-compatible. Its named
 stages (``jax.named_scope``) read like the physics in a profile: kick, drift,
-neighbours, contacts, walls, kick (seed Sects. 2.1, 2.2; physics.md Sect. 5).
+neighbours, contacts, walls, kick (Marohnic et al. 2023, Sect. 2.1, 2.2; docs/model.md).
 """
 
 from __future__ import annotations

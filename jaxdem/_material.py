@@ -26,7 +26,7 @@ def _leaf(x):
 
 
 class Material(eqx.Module):
-    """Soft-sphere spring-dashpot-slider parameters (physics.md Sect. 2).
+    """Soft-sphere spring-dashpot-slider parameters (docs/model.md).
 
     Attributes (SI units; scalars, or arrays of shape ``(W,)`` for walls):
         k_n: normal spring constant [N/m].

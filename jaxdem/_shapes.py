@@ -1,9 +1,9 @@
-"""Shape library for bonded aggregates ("glued spheres"), seed Fig. 1.
+"""Shape library for bonded aggregates ("glued spheres"), Marohnic et al. 2023, Fig. 1.
 
 A :class:`Shape` is a rigid union of member spheres, stored in the aggregate's
 body frame: offsets are relative to the centre of mass (uniform density, so
 member masses are proportional to radius^3) and expressed in the principal frame
-(right-handed, principal moments ascending). Inertia follows physics.md Sect. 1:
+(right-handed, principal moments ascending). Inertia follows docs/model.md:
 ``I = sum_i m_i [(2/5 s_i^2 + |d_i|^2) 1 - d_i d_i^T]`` (overlap volume not
 corrected). Orientations are unit quaternions ``(w, x, y, z)``, body -> space.
 NumPy only, float64; lengths in the caller's unit (SI: m), masses in kg.
@@ -96,7 +96,7 @@ class Shape:
         """Total mass, inertia about the COM and principal moments.
 
         Give either ``density`` (kg/m^3, member masses 4/3 pi s^3 rho; default 1) or
-        ``masses`` ((M,) kg or a scalar for every member). Inertia uses the physics.md
+        ``masses`` ((M,) kg or a scalar for every member). Inertia uses the docs/model.md
         convention about the mass-weighted COM of the given masses.
 
         Returns:
@@ -292,7 +292,7 @@ def irregular(
     packing: float = 0.45,
     tol: float = 1e-3,
 ) -> Shape:
-    """Irregular aggregate of n equal spheres packed in an ellipsoidal hull (seed Fig. 1).
+    """Irregular aggregate of n equal spheres in an ellipsoidal hull (Marohnic et al. 2023, Fig. 1).
 
     The hull has semi-axes ``c * axes`` with c chosen so that the member volume is
     ``packing`` times the hull volume: c = r (n / (packing prod(axes)))^(1/3).

@@ -4,7 +4,7 @@ A wall is a half-space boundary: particles live on the side its unit
 ``normal`` points to. It moves rigidly with a prescribed sinusoidal
 displacement ``amplitude * sin(omega t + phase)`` (zero amplitude: fixed).
 Walls use the same contact law as particle pairs, with the wall taken as a
-neighbour of infinite mass and radius (physics.md Sect. 2) and their own
+neighbour of infinite mass and radius (docs/model.md) and their own
 :class:`~jaxdem.Material`.
 """
 

@@ -1,4 +1,4 @@
-"""Physics of bonded aggregates (physics.md Sects. 1, 4, 5), float64 throughout.
+"""Physics of bonded aggregates (docs/model.md), float64 throughout.
 
 - Rest and settling on a frictional floor: a tetrahedron and a cube placed on
   a face stay put; a rod dropped at 30 degrees lands flat; tetrahedra dropped

@@ -1,4 +1,4 @@
-"""Closed-form checks of whole collisions (physics.md Sect. 8), run through the engine.
+"""Closed-form checks of whole collisions (docs/model.md), run through the engine.
 
 Each test scans the step once (``conftest.rollout``), records positions,
 velocities and spins at every step and finds the events (contact start and

@@ -1,4 +1,4 @@
-"""Invariants of an isolated system (physics.md Sect. 8), in float32 and float64.
+"""Invariants of an isolated system (docs/model.md), in float32 and float64.
 
 - Linear and angular momentum are conserved to round-off with every
   dissipative and frictional model switched on: pair forces are evaluated once

@@ -1,4 +1,4 @@
-"""Unit tests of the per-contact law (physics.md Sect. 2) and of its lift to pairs.
+"""Unit tests of the per-contact law (docs/model.md) and of its lift to pairs.
 
 Two layers:
 
@@ -443,7 +443,7 @@ def test_pair_angular_momentum_balance(dtype, friction):
 
 
 def test_contact_history_survives_a_forced_rebuild(dtype):
-    """physics.md Sect. 2: the history belongs to the pair. A slow oblique, spinning
+    """docs/model.md: the history belongs to the pair. A slow oblique, spinning
     collision is interrupted mid-contact by a forced neighbour-list rebuild; the
     run goes on bit for bit as without it."""
     radii = np.array([R_MAX, R_MAX])

@@ -1,4 +1,4 @@
-"""Tests for jaxdem._demparams (parameter suggestion and checks, physics.md Sect. 3)."""
+"""Tests for jaxdem._demparams (parameter suggestion and checks, docs/parameters.md)."""
 
 from __future__ import annotations
 
@@ -113,7 +113,7 @@ def test_gravity_regime_by_hand_and_65_rho_g_h_s():
     p = suggest_parameters(s, density=rho, gravity=g, height=h, packing=0.6)
     assert p.regime == "gravity"
     assert p.k_n == pytest.approx(0.6 * rho * g * h * s**2 / (0.01 * s), rel=1e-12)
-    # physics.md / Schwartz et al. 2012: ~65 rho g H s for phi = 0.65, x_max = 0.01 s
+    # Schwartz, Richardson & Michel 2012: ~65 rho g H s for phi = 0.65, x_max = 0.01 s
     p65 = suggest_parameters(s, density=rho, gravity=g, height=h, packing=0.65)
     assert p65.k_n == pytest.approx(65 * rho * g * h * s, rel=1e-12)
     # without a density the gravity regime uses mass / (4/3 pi s^3)

@@ -19,7 +19,13 @@ from .._errors import InputError
 __all__ = ["random_packing", "Column", "Ball", "SHAPE_CHOICES", "MIXED"]
 
 SHAPE_CHOICES = ("sphere", "dumbbell", "diamond", "tetrahedron", "rod", "cube", "mixed")
-MIXED = ("dumbbell", "diamond", "tetrahedron", "rod", "cube")  # the seed's mix: no free spheres
+MIXED = (
+    "dumbbell",
+    "diamond",
+    "tetrahedron",
+    "rod",
+    "cube",
+)  # the mix of Marohnic et al. (2023): no free spheres
 
 
 def add_shape_argument(parser) -> None:

@@ -1,15 +1,15 @@
-"""Box filling (seed Sect. 3.3): grains dropped from a loose cloud into an open box.
+"""Box filling (Marohnic et al. 2023, Sect. 3.3): grains dropped from a cloud into an open box.
 
 Open box 10 cm x 10 cm (floor and four walls), member spheres of radius
 0.25 cm, density 2700 kg/m^3, lunar gravity 1.62 m/s^2, e_n = 0.5,
 mu_s = 0.5. ``--shape`` picks the grains: free spheres (the default, laid on
-a staggered lattice) or rigid aggregates of the seed's Fig. 1 (dumbbell,
+a staggered lattice) or rigid aggregates of Fig. 1 of Marohnic et al. (2023) (dumbbell,
 diamond, tetrahedron, rod, cube) in random orientations, or ``mixed``: the
-five aggregate shapes in equal shares of member spheres (the seed's "mixed
+five aggregate shapes in equal shares of member spheres (Marohnic et al.'s (2023) "mixed
 aggregates", no free spheres). Aggregates start from a random loose cloud
 (random sequential addition, no two members overlapping). ``--n`` counts
 member spheres: the default (1000) finishes in minutes on 2 CPU cores;
-``--n 6400`` is the seed's size. Headline quantity: the kinetic energy
+``--n 6400`` is the size of Marohnic et al. (2023). Headline quantity: the kinetic energy
 falling as the bed settles, and the bed's height and packing fraction.
 """
 

@@ -1,4 +1,4 @@
-"""Gravitational collapse (seed Sect. 3.3, Table 1): a cloud settles into a rubble pile.
+"""Gravitational collapse (Marohnic et al. 2023, Sect. 3.3): a cloud settles into a rubble pile.
 
 A loose, nearly stationary cloud of spheres or rigid aggregates (``--shape``,
 as in ``box-fill``) of 50 m member spheres (density 2700 kg/m^3) collapses
@@ -12,7 +12,7 @@ critical spin ``sqrt(G M / R^3)``.
 Headline outputs: the pile's bulk radius, bulk density and packing fraction,
 and the total energy and angular momentum over time (``collapse.png``). The
 default (500 spheres, 3 free-fall times) finishes in a few minutes on 2 CPU
-cores; ``--n 20000 --shape mixed`` is the seed's size.
+cores; ``--n 20000 --shape mixed`` is the size of Marohnic et al. (2023).
 """
 
 from __future__ import annotations
