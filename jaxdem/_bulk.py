@@ -26,11 +26,13 @@ import math
 
 import numpy as np
 
+from ._bodies import mass_properties
 from ._errors import InputError
+from ._gravity import G_SI
 
 __all__ = ["BulkShape", "bulk_shape", "friends_of_friends", "ellipsoid_axes"]
 
-G_SI = 6.674e-11  # jaxdem.G_SI; kept literal so this module imports without JAX
+
 DEFAULT_GAP = 0.1  # in units of the mean sphere radius
 
 
@@ -170,14 +172,11 @@ def bulk_shape(state, *, gap: float | None = None, G: float = G_SI) -> BulkShape
     group_mass = np.bincount(labels, mass)
     members = np.flatnonzero(labels == int(np.argmax(group_mass)))
     x, v, w, s, m = pos[members], vel[members], spin[members], radius[members], mass[members]
-    total = float(m.sum())
-    com = m @ x / total
+    mass_b, com_b, inertia_b = mass_properties(x, m, s, np.zeros(len(m), np.int64))
+    total, com, inertia = float(mass_b[0]), com_b[0], inertia_b[0]
     v_com = m @ v / total
     d = x - com
     own = 0.4 * m * s**2
-    inertia = np.sum(own + m * np.sum(d * d, axis=1)) * np.eye(3) - np.einsum(
-        "i,ij,ik->jk", m, d, d
-    )
     ang = np.sum(m[:, None] * np.cross(d, v - v_com) + own[:, None] * w, axis=0)
     moments, vecs = np.linalg.eigh(inertia)
     axes = ellipsoid_axes(moments, total)
