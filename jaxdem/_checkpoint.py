@@ -38,6 +38,7 @@ _ADDED_LATER = {  # datasets of later formats, and their values in older snapsho
     "state/pos_lo": 0.0,
     "state/bodies/com_lo": 0.0,
     "state/time_lo": 0.0,
+    "state/radius_lo": 0.0,
     "params/spin_up": 0.0,
     "params/encounter/GM": 0.0,
     "params/encounter/q": 1.0,

@@ -151,7 +151,8 @@ def _slider(state: V3, stiffness, damping: V3, cap):
     """
     trial = state * stiffness + damping
     size = V.safe_norm(trial)
-    over = size > cap
+    # a zero cap holds even a trial whose squared norm underflows (size 0)
+    over = (size > cap) | (cap <= 0)
     value = V.where(over, trial * V.safe_div(cap, size), trial)
     state = V.where(over, (value - damping) * V.safe_div(1.0, stiffness), state)
     return value, state
@@ -212,7 +213,7 @@ def contact_law(
         f_t, slip = _slider(slip, mat.k_t, u_t * c_t, cap)
     else:  # pkdgrav reset rule
         trial = slip * mat.k_t + u_t * c_t
-        over = V.safe_norm(trial) > cap
+        over = (V.safe_norm(trial) > cap) | (cap <= 0)
         u_t_abs = V.safe_norm(u_t)
         sliding = u_t * V.safe_div(jnp.minimum(cap, c_t * u_t_abs), u_t_abs)
         f_t = V.where(over, sliding, trial)

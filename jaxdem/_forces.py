@@ -8,8 +8,10 @@ pair ends (out-of-range sentinel entries are dropped).
 
 Both laws take the particles as one :class:`Particles` value and the
 neighbour lists. Pair displacements are formed from the float-pair
-positions (``_floatpair``), so they are resolved at the scale of the
-separation, not of the coordinates.
+positions and radii (``_floatpair``) and overlaps as ``_floatpair.gap``, so
+an overlap is rounded at its own scale, not at the scale of the coordinates
+or of the centre distance: float32 resolves overlaps of 1e-10 m between
+5 mm spheres as float64 does.
 """
 
 from __future__ import annotations
@@ -20,10 +22,11 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from . import _floatpair as fp
 from . import _vec as V
 from ._contact import ContactGeometry, ContactHistory, ContactModel, contact_law
 from ._material import Material
-from ._neighbors import NeighborConfig, NeighborList, displacement
+from ._neighbors import NeighborConfig, NeighborList, minimum_image
 from ._vec import V3
 from ._walls import Walls
 
@@ -36,7 +39,9 @@ class Particles(NamedTuple):
     pos, pos_lo: centre as a float pair ``pos + pos_lo`` [m] (``_floatpair``).
     vel: velocity [m/s] (the predicted one, in the step).
     spin: angular velocity [rad/s].
-    radius: ``(N,)`` sphere radius [m].
+    radius, radius_lo: ``(N,)`` sphere radius as a float pair [m] (the low part
+        keeps what the dtype rounds off a given radius: 5.6e-11 m of 2.5 mm in
+        float32, a tenth of a light contact's overlap).
     mass: ``(N,)`` mass of the dashpots' reduced mass [kg] (the body's for
         aggregate members).
     """
@@ -47,12 +52,14 @@ class Particles(NamedTuple):
     spin: V3
     radius: Array
     mass: Array
+    radius_lo: Array
 
     @classmethod
     def of(cls, state, vel, spin) -> Particles:
         """The particles of ``state`` moving with ``vel`` and ``spin`` ``(N, 3)``."""
         pos, lo, v, w = (V3.from_array(a, axis=1) for a in (state.pos, state.pos_lo, vel, spin))
-        return cls(pos, lo, v, w, state.radius, state.contact_mass)
+        r_lo = state.radius_lo if state.radius_lo is not None else jnp.zeros_like(state.radius)
+        return cls(pos, lo, v, w, state.radius, state.contact_mass, r_lo)
 
     def take(self, k) -> Particles:
         """The particles at indices ``k`` (any shape)."""
@@ -74,9 +81,10 @@ def pair_forces(
 ):
     """Per-particle contact force and torque from the pair list ``nbrs.lo``, ``nbrs.hi``.
 
-    The displacement of a pair is ``(pos_hi - pos_lo) + (lo_hi - lo_lo)`` of the
-    float-pair positions (minimum image when periodic): exact in its first
-    term for neighbours, rounded once at the scale of the separation.
+    The displacement of a pair is the float pair ``two_sum(pos_hi, -pos_lo)``
+    plus the low parts (minimum image when periodic), and the overlap is
+    ``_floatpair.gap`` of it and of the radius sum: rounded at the scale of
+    the overlap.
     Returns ``force`` and ``torque`` (:class:`V3`, ``(N,)``), the new pair
     history (``(P,)``), the number of touching pairs and the largest overlap /
     smaller radius.
@@ -89,15 +97,21 @@ def pair_forces(
     # XLA's CPU backend does not fuse sibling outputs: every output of a fused
     # graph recomputes the whole graph. Barriers between the stages below keep
     # each stage small (measured: ~2x faster step).
+    rho_hi, rho_err = fp.two_sum(b.pos, -a.pos)
+    rho_hi = minimum_image(rho_hi, cfg)
+    rho_lo = rho_err + (b.pos_lo - a.pos_lo)
+    s_sum, s_err = fp.two_sum(a.radius, b.radius)
     gathered = (
         a.radius, b.radius, a.mass, b.mass, a.spin, b.spin, b.vel - a.vel,
-        displacement(b.pos, a.pos, cfg) + (b.pos_lo - a.pos_lo),
+        rho_hi, rho_lo, s_sum, s_err + (a.radius_lo + b.radius_lo),
     )  # fmt: skip
-    s_lo, s_hi, m_lo, m_hi, w_lo, w_hi, dv, rho = jax.lax.optimization_barrier(gathered)
-    d = V.safe_norm(rho)
-    n_hat = rho * V.safe_div(1.0, d)
-    n_hat, d = jax.lax.optimization_barrier((n_hat, d))
-    overlap = jnp.where(valid, s_lo + s_hi - d, 0.0)
+    gathered = jax.lax.optimization_barrier(gathered)
+    s_lo, s_hi, m_lo, m_hi, w_lo, w_hi, dv, rho_hi, rho_lo, s_sum, s_sum_lo = gathered
+    # the overlap rounded at its own scale, not the distance's (``_floatpair.gap``)
+    gap, d = fp.gap(rho_hi, rho_lo, s_sum, s_sum_lo)
+    n_hat = (rho_hi + rho_lo) * V.safe_div(1.0, d)
+    n_hat, d, gap = jax.lax.optimization_barrier((n_hat, d, gap))
+    overlap = jnp.where(valid, gap, 0.0)
     l_lo = V.safe_div(s_lo**2 - s_hi**2 + d**2, 2.0 * d)
     l_hi = d - l_lo
     u = dv + V.cross(n_hat, w_hi) * l_hi + V.cross(n_hat, w_lo) * l_lo
@@ -154,8 +168,11 @@ def wall_forces(
         rows(walls.normal),
     )
     s, w_p = p.radius, p.spin
-    dist = V.dot((p.pos - wall_pos) + p.pos_lo, normal)  # centre to plane
-    overlap = jnp.where(valid & (dist > -s), s - dist, 0.0)
+    # centre to plane as a pair; s - dist_hi is exact near contact (Sterbenz)
+    dist_hi = V.dot(p.pos - wall_pos, normal)
+    dist_lo = V.dot(p.pos_lo, normal)
+    dist = dist_hi + dist_lo
+    overlap = jnp.where(valid & (dist > -s), (s - dist_hi) + (p.radius_lo - dist_lo), 0.0)
     n_hat = -normal  # from particle to wall
     u = wall_vel - p.vel + V.cross(n_hat, w_p) * dist
     geom = ContactGeometry(

@@ -132,7 +132,11 @@ class NeighborList(eqx.Module):
 
 def displacement(a, b, cfg: NeighborConfig):
     """``a - b`` (:class:`V3` or ``(3, ...)`` arrays), minimum image when periodic."""
-    d = a - b
+    return minimum_image(a - b, cfg)
+
+
+def minimum_image(d, cfg: NeighborConfig):
+    """The periodic image of the separation ``d`` nearest zero (``d`` itself if not periodic)."""
     if cfg.periodic_box is None:
         return d
     if isinstance(d, V3):

@@ -246,6 +246,7 @@ def state_of(a: ParticleArrays) -> State:
     """The :class:`State` of checked particle arrays (free spheres, no lists yet)."""
     dtype, n = a.dtype, a.n
     hi, lo = split_positions(a.pos, dtype)
+    r_hi, r_lo = split_positions(a.radius, dtype)
     mass, radius, body, vel, spin = a.mass, a.radius, a.body, a.vel, a.spin
     zero3 = np.zeros((n, 3), dtype)
     placeholder = NeighborConfig(
@@ -258,7 +259,8 @@ def state_of(a: ParticleArrays) -> State:
         spin=jnp.asarray(spin),
         acc=jnp.asarray(zero3),
         ang_acc=jnp.asarray(zero3),
-        radius=jnp.asarray(radius.astype(dtype)),
+        radius=jnp.asarray(r_hi),
+        radius_lo=jnp.asarray(r_lo),
         mass=jnp.asarray(mass.astype(dtype)),
         inertia=jnp.asarray((0.4 * mass * radius**2).astype(dtype)),
         body=jnp.asarray(body),

@@ -61,7 +61,8 @@ class State(eqx.Module):
         spin: ``(N, 3)`` angular velocities [rad/s].
         acc: ``(N, 3)`` accelerations from the last force evaluation [m/s^2].
         ang_acc: ``(N, 3)`` angular accelerations from the last evaluation.
-        radius: ``(N,)`` sphere radii [m].
+        radius: ``(N,)`` sphere radii [m], rounded to the dtype; ``radius_lo``
+            the rest (``_floatpair``; overlaps are formed from both).
         mass: ``(N,)`` sphere masses [kg].
         inertia: ``(N,)`` moments of inertia ``2/5 m s^2`` [kg m^2].
         body: ``(N,)`` int32 body id (a free sphere is a body of one).
@@ -103,6 +104,7 @@ class State(eqx.Module):
     field_acc: Array = None
     pos_lo: Array = None
     time_lo: Array = None
+    radius_lo: Array = None
     bodies: object = None
     points: object = None
     gravity_plan: object = None

@@ -43,6 +43,58 @@ def test_tiny_drifts_accumulate_in_float32():
     assert abs(moved - 1e-6) < 1e-12, moved
 
 
+def test_two_square_is_error_free_under_jit():
+    rng = np.random.default_rng(1)
+    a = (rng.uniform(-1, 1, 10_000) * 10.0 ** rng.uniform(-4, 0, 10_000)).astype(np.float32)
+    p, e = jax.jit(fp.two_square)(jnp.asarray(a))
+    exact = a.astype(np.float64) ** 2
+    np.testing.assert_array_equal(np.asarray(p, np.float64) + np.asarray(e, np.float64), exact)
+
+
+def test_overlap_is_rounded_at_its_own_scale():
+    """Float32 overlaps of touching pairs (1e-12..1e-7 m between 2.5 mm spheres, centres
+    anywhere in a 0.1 m box, including next to the origin where neighbouring
+    coordinates differ by more than a factor of two) equal float64's to float32
+    round-off of the overlap itself (and 1e-14 m), and every sign agrees: the plain
+    ``s - |x_j - x_i|`` in float32 is off by up to half an ulp of the distance,
+    2.3e-10 m."""
+    from jaxdem._vec import V3
+
+    rng = np.random.default_rng(2)
+    n = 20_000
+    r = 0.0025 * (1 + 0.2 * rng.uniform(-1, 1, (n, 2)))
+    xi = rng.uniform(0, 0.1, (n, 3))
+    xi[: n // 4] = rng.uniform(0.002, 0.004, (n // 4, 3))  # next to the origin
+    direction = rng.normal(size=(n, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    target = rng.choice([-1, 1], n) * 10.0 ** rng.uniform(-12, -7, n)
+    xj = xi + direction * (r.sum(1) - target)[:, None]
+    hi = [x.astype(np.float32) for x in (xi, xj)]
+    lo = [(x - h.astype(np.float64)).astype(np.float32) for x, h in zip((xi, xj), hi)]
+    r_hi = r.astype(np.float32)
+    r_lo = (r - r_hi.astype(np.float64)).astype(np.float32)
+    # the float64 reference of exactly the positions and radii float32 holds
+    pos64 = [h.astype(np.float64) + l.astype(np.float64) for h, l in zip(hi, lo)]
+    s64 = r_hi.astype(np.float64).sum(1) + r_lo.astype(np.float64).sum(1)
+    ref = s64 - np.linalg.norm(pos64[1] - pos64[0], axis=1)
+
+    @jax.jit
+    def gap(hi_i, hi_j, lo_i, lo_j, r_hi, r_lo):
+        rho_hi, err = fp.two_sum(hi_j, -hi_i)
+        s, s_err = fp.two_sum(r_hi[:, 0], r_hi[:, 1])
+        v3 = lambda a: V3.from_array(a, axis=1)  # noqa: E731
+        return fp.gap(v3(rho_hi), v3(err + (lo_j - lo_i)), s, s_err + r_lo[:, 0] + r_lo[:, 1])
+
+    ov, d = gap(*(jnp.asarray(a) for a in (hi[0], hi[1], lo[0], lo[1], r_hi, r_lo)))
+    ov = np.asarray(ov, np.float64)
+    assert np.all(np.sign(ov) == np.sign(ref))
+    # the floor, 1e-14 m, is the float pair's own resolution (eps^2 ~ 1.4e-14 relative)
+    assert np.all(np.abs(ov - ref) <= 4e-7 * np.abs(ref) + 1e-14)
+    np.testing.assert_allclose(np.asarray(d, np.float64), s64 - ref, rtol=1e-7)
+    plain = (r_hi.sum(1) - np.linalg.norm(hi[1] - hi[0], axis=1)).astype(np.float64)
+    assert np.mean(np.sign(plain) != np.sign(ref)) > 0.1  # what the old overlap did
+
+
 def _column(dtype, offset):
     """A column of 8 spheres resting under lunar gravity on a floor, ``offset`` from the
     origin; lightest contact overlap m g / k_n = 1e-9 m at the top."""

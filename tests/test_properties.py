@@ -28,13 +28,19 @@ from jaxdem._neighbors import NeighborConfig
 from jaxdem._vec import V3
 
 pytestmark = pytest.mark.usefixtures("x64")
+# derandomized: CI sees the same examples on every run (a failure is reproducible)
 SETTINGS = settings(
-    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
-)
+    max_examples=60, deadline=None, derandomize=True,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)  # fmt: skip
 MODELS = [ContactModel(friction=f, rolling=True, twisting=True) for f in ("cundall", "reset")]
 
 finite = functools.partial(st.floats, allow_nan=False, allow_infinity=False)
-vector = st.tuples(finite(-1, 1), finite(-1, 1), finite(-1, 1))
+# components below 1e-30 are zero: products of two such leave the float64 range (the
+# law's caps then compare underflowed values), and no contact geometry has them
+vector = st.tuples(finite(-1, 1), finite(-1, 1), finite(-1, 1)).map(
+    lambda v: tuple(0.0 if abs(c) < 1e-30 else c for c in v)
+)
 unit = vector.filter(lambda v: np.linalg.norm(v) > 0.1).map(
     lambda v: np.asarray(v) / np.linalg.norm(v)
 )
@@ -131,7 +137,7 @@ def test_pair_forces_are_equal_and_opposite_and_moments_balance(
     pos = np.stack([p0, p0 + d * n_hat])
     particles = Particles(
         _v3(pos), _v3(np.zeros((2, 3))), _v3(np.asarray(v) * 2), _v3(np.asarray(w) * 200),
-        jnp.asarray(r), jnp.asarray(np.asarray(m)),
+        jnp.asarray(r), jnp.asarray(np.asarray(m)), jnp.zeros(2),
     )  # fmt: skip
     hist = ContactHistory.zeros((1,), jnp.float64)
     force, torque, *_ = _pair(model, _material(mat), 1e-5, particles, hist)
