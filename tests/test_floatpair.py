@@ -70,11 +70,11 @@ def test_overlap_is_rounded_at_its_own_scale():
     target = rng.choice([-1, 1], n) * 10.0 ** rng.uniform(-12, -7, n)
     xj = xi + direction * (r.sum(1) - target)[:, None]
     hi = [x.astype(np.float32) for x in (xi, xj)]
-    lo = [(x - h.astype(np.float64)).astype(np.float32) for x, h in zip((xi, xj), hi)]
+    lo = [(x - h.astype(np.float64)).astype(np.float32) for x, h in zip((xi, xj), hi, strict=True)]
     r_hi = r.astype(np.float32)
     r_lo = (r - r_hi.astype(np.float64)).astype(np.float32)
     # the float64 reference of exactly the positions and radii float32 holds
-    pos64 = [h.astype(np.float64) + l.astype(np.float64) for h, l in zip(hi, lo)]
+    pos64 = [h.astype(np.float64) + l.astype(np.float64) for h, l in zip(hi, lo, strict=True)]
     s64 = r_hi.astype(np.float64).sum(1) + r_lo.astype(np.float64).sum(1)
     ref = s64 - np.linalg.norm(pos64[1] - pos64[0], axis=1)
 
