@@ -64,6 +64,9 @@ _EXPORTS = {
     "with_spin_up": "_piles",
     "with_encounter": "_piles",
     "flyby": "_piles",
+    "is_settled": "_piles",
+    "make_progenitor": "_scenarios.collapse",
+    "read_track": "_scenarios._driver",
     # gravity
     "Gravity": "_gravity",
     "PointMasses": "_gravity",
@@ -143,9 +146,10 @@ if TYPE_CHECKING:  # for type checkers and IDEs
     from ._material import Material, contact_duration, damping_coefficient
     from ._neighbors import NeighborConfig, NeighborList
     from ._output import Output, resume
-    from ._piles import flyby, load_pile, pile_at_rest, with_encounter, with_spin_up
+    from ._piles import flyby, is_settled, load_pile, pile_at_rest, with_encounter, with_spin_up
     from ._runner import advance, run, trajectory
-    from ._scenarios._driver import run_scenario
+    from ._scenarios._driver import read_track, run_scenario
+    from ._scenarios.collapse import make_progenitor
     from ._simulation import Simulation, make_state
     from ._state import State
     from ._system import Encounter, Params, System

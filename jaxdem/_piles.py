@@ -23,7 +23,33 @@ from ._simulation import Simulation, split_positions
 from ._spinup import pile_frame, spin_up_kick
 from ._system import Encounter
 
-__all__ = ["load_pile", "pile_at_rest", "with_spin_up", "with_encounter", "flyby"]
+__all__ = [
+    "load_pile", "pile_at_rest", "with_spin_up", "with_encounter", "flyby", "is_settled",
+    "SETTLED_DROP", "SETTLED_FLOOR",
+]  # fmt: skip
+
+# A pile is settled when its kinetic energy has stopped falling: over the last
+# two snapshot intervals (a fifth of a default run) it fell by less than
+# SETTLED_DROP, or it is below SETTLED_FLOOR times the gravitational binding
+# energy (residual jitter at round-off).
+SETTLED_DROP = 0.2
+SETTLED_FLOOR = 1e-9
+SETTLED_RULE = (
+    f"kinetic energy fell by less than {SETTLED_DROP:.0%} over the last two snapshot "
+    f"intervals, or is below {SETTLED_FLOOR:g} of |potential energy|"
+)
+
+
+def is_settled(kinetic, potential) -> bool:
+    """Whether a series of kinetic energies (one per snapshot, oldest first) has
+    stopped falling, by the rule ``SETTLED_RULE``; ``potential`` is the pile's
+    (negative) gravitational energy at the last one. Needs three snapshots."""
+    ke = [float(x) for x in kinetic]
+    if len(ke) < 3:
+        return False
+    if ke[-1] <= SETTLED_FLOOR * abs(float(potential)):
+        return True
+    return ke[-1] >= (1.0 - SETTLED_DROP) * ke[-3]
 
 
 def _recentred(hi, lo, centre):
@@ -62,13 +88,15 @@ def pile_at_rest(sim: Simulation) -> Simulation:
     return out.with_gravity_plan(rebuild=True).initialized()
 
 
-def load_pile(path, *, dtype=None) -> Simulation:
+def load_pile(path, *, dtype=None, require_settled: bool = True) -> Simulation:
     """A progenitor: the latest snapshot of a run folder (or a snapshot file), at rest.
 
     ``path``: the output folder of ``jaxdem run collapse`` (its latest
     snapshot is taken) or one ``snap_*.h5`` file. ``dtype``: refuse a
     snapshot of another precision (``None`` takes the stored one; a float64
-    snapshot needs ``jax_enable_x64``). See :func:`pile_at_rest`.
+    snapshot needs ``jax_enable_x64``). ``require_settled``: for a folder,
+    refuse a pile whose kinetic energy is still falling over its last three
+    snapshots (:func:`is_settled`). See :func:`pile_at_rest`.
     """
     from ._checkpoint import load_simulation
 
@@ -80,8 +108,10 @@ def load_pile(path, *, dtype=None) -> Simulation:
                 f"{path}: no snapshot (snap_*.h5) in this folder; make a progenitor with "
                 "`jaxdem run collapse --out DIR` first."
             )
-        path = snaps[-1]
-    elif not path.exists():
+        folder, path = path, snaps[-1]
+    else:
+        folder = None
+    if not path.exists():
         raise InputError(f"{path}: no such file or folder (a collapse run's output folder).")
     sim, _ = load_simulation(path)
     stored = np.dtype(sim.state.pos.dtype)
@@ -92,7 +122,30 @@ def load_pile(path, *, dtype=None) -> Simulation:
             f"{path}: this run has no self-gravity, so it is not a rubble pile; use the "
             "output of `jaxdem run collapse`."
         )
+    if folder is not None and require_settled:
+        _check_settled(folder, _io.list_snapshots(folder)[-3:], load_simulation)
     return pile_at_rest(sim)
+
+
+def _check_settled(folder, snaps, load_simulation) -> None:
+    from ._gravity import gravity_potential_energy
+
+    sims = [load_simulation(p)[0] for p in snaps]
+    ke = [float(x.state.kinetic_energy()) for x in sims]
+    last = sims[-1]
+    pot = float(
+        gravity_potential_energy(
+            last.state.pos, last.state.mass, last.params.softening, G=float(last.params.G)
+        )
+    )
+    if not is_settled(ke, pot):
+        step = int(last.state.step_count)
+        raise InputError(
+            f"{folder}: the pile is not settled ({SETTLED_RULE}: kinetic energy over the "
+            f"last snapshots {', '.join(f'{x:.3g}' for x in ke)} J). Run the collapse "
+            f"longer (`jaxdem run collapse --resume {folder} --steps {2 * step}`), or pass "
+            "require_settled=False to take it as it is."
+        )
 
 
 def _positive(name, value, unit):

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -143,7 +144,13 @@ def test_load_pile_from_a_snapshot(tmp_path, x64):
     a run without self-gravity are refused with the fix."""
     sim = _cloud(self_gravity=True, G=1.0, spin=1.0)
     jd.save_simulation(tmp_path / "snap_000000000.h5", sim)
-    pile = jd.load_pile(tmp_path)
+    with pytest.raises(jd.InputError, match="not settled"):
+        jd.load_pile(tmp_path)  # one snapshot cannot show the energy has stopped falling
+    pile = jd.load_pile(tmp_path, require_settled=False)
+    np.testing.assert_array_equal(
+        np.asarray(jd.load_pile(tmp_path / "snap_000000000.h5").state.pos),
+        np.asarray(pile.state.pos),
+    )  # a snapshot file is taken as it is
     assert np.abs(np.asarray(pile.state.momentum())).max() < 1e-12
     np.testing.assert_allclose(_pairwise(pile.state), _pairwise(sim.state), atol=1e-12)
     empty = tmp_path / "empty"
@@ -156,3 +163,32 @@ def test_load_pile_from_a_snapshot(tmp_path, x64):
     with pytest.raises(jd.InputError, match="no self-gravity"):
         jd.load_pile(plain)
     assert math.isfinite(float(pile.state.kinetic_energy()))
+
+
+def test_settled_rule():
+    """Settled: kinetic energy fell by less than 20% over the last two snapshot
+    intervals, or is at the floor; still falling (or too few snapshots) is not."""
+    assert not jd.is_settled([10.0, 5.0], -1.0)
+    assert not jd.is_settled([10.0, 5.0, 2.0, 1.0], -1.0)  # halving: still falling
+    assert jd.is_settled([10.0, 1.0, 0.9, 0.85], -1.0)
+    assert jd.is_settled([10.0, 1.0, 1.2, 0.95], -1.0)  # fluctuating at a floor
+    assert jd.is_settled([1.0, 1e-3, 1e-6, 1e-10], -1.0)  # below 1e-9 |E_pot|
+    assert not jd.is_settled([1.0, 1e-3, 1e-6, 1e-8], -1.0)
+
+
+def test_load_pile_refuses_a_pile_still_settling(tmp_path, x64):
+    """A folder whose last three snapshots show the kinetic energy still halving is
+    refused, naming the rule and the resume command; slowed to a floor, accepted."""
+    sim = _cloud(self_gravity=True, G=1.0)
+
+    def save(i, scale):
+        st = dataclasses.replace(sim.state, vel=sim.state.vel * scale, step_count=i)
+        jd.save_simulation(tmp_path / f"snap_{i:09d}.h5", dataclasses.replace(sim, state=st))
+
+    for i, scale in enumerate((1.0, 0.7, 0.4)):
+        save(i, scale)
+    with pytest.raises(jd.InputError, match="not settled.*--resume"):
+        jd.load_pile(tmp_path)
+    save(3, 0.39)
+    save(4, 0.39)
+    assert jd.load_pile(tmp_path).state.n == sim.state.n

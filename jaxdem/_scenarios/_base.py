@@ -13,6 +13,8 @@ __all__ = ["Scenario", "get_scenario", "scenario_names"]
 _REGISTRY = {
     "box-fill": "jaxdem._scenarios.box_fill:BoxFill",
     "collapse": "jaxdem._scenarios.collapse:Collapse",
+    "spin-up": "jaxdem._scenarios.spin_up:SpinUp",
+    "tidal": "jaxdem._scenarios.tidal:Tidal",
 }
 
 
@@ -56,7 +58,29 @@ class Scenario(abc.ABC):
 
     @abc.abstractmethod
     def plot(self, series: list[dict], path, settings: dict) -> None:
-        """PNG of the headline quantity over the saved snapshots."""
+        """PNG of the headline quantity over the saved snapshots (or over the track,
+        for a scenario with checks)."""
+
+    # A scenario with checks (``check_every`` not None) runs in chunks of that
+    # many steps; after each the driver appends ``track(sim)`` to the folder's
+    # ``track.jsonl`` and stops early once ``finished(track)`` holds.
+
+    def check_every(self, settings: dict) -> int | None:
+        """Steps between checks (``None``: no checks; the run takes its steps)."""
+        return None
+
+    def track(self, sim, settings: dict) -> dict:
+        """Headline numbers of the state at a check (cheap: it runs every check)."""
+        return {}
+
+    def finished(self, track: list[dict], settings: dict) -> bool:
+        """True when the experiment is over (for example the pile has disrupted)."""
+        return False
+
+    def report(self, series: list[dict], settings: dict) -> dict:
+        """The experiment's result, added to the summary, from its track (with checks)
+        or from the summaries of its snapshots (without)."""
+        return {}
 
 
 def scenario_names() -> list[str]:

@@ -12,7 +12,7 @@ from .. import _io
 from .._errors import InputError
 from ._base import get_scenario
 
-__all__ = ["run_scenario"]
+__all__ = ["run_scenario", "read_track"]
 
 
 def _series(directory: Path, scenario, settings) -> list[dict]:
@@ -53,6 +53,10 @@ def run_scenario(
         # Settings and dtype are checked before the snapshot is read into JAX.
         sim, attrs = load_simulation(_io.latest_snapshot(directory))
         writer = Output(directory, resume=True, vtk=vtk, attrs=attrs_of(name, settings, save_every))
+        checks = scenario.check_every(settings)
+        track = _read_track(directory, int(sim.state.step_count)) if checks else []
+        if checks:
+            _write_track(directory, track)
     else:
         directory = Path(out if out is not None else f"out-{name}")
         settings = scenario.settings(**{k: v for k, v in settings.items() if v is not None})
@@ -64,47 +68,126 @@ def run_scenario(
         # With Gravity(every=k) the run advances in units of k steps.
         k = 1 if sim.system.gravity is None else sim.system.gravity.every
         total = settings["steps"] = k * -(-int(settings["steps"]) // k)
-        save_every = save_every or k * max(total // (10 * k), 1)
+        checks = scenario.check_every(settings)
+        unit = checks or k
+        save_every = save_every or unit * max(total // (10 * unit), 1)
         save_every = min(save_every, total) if total else k
-        if save_every % k:
-            raise InputError(
-                f"--save-every ({save_every}) must be a multiple of {k} (gravity kicks)."
-            )
+        if save_every % unit:
+            what = "steps between checks" if checks else "gravity kicks"
+            raise InputError(f"--save-every ({save_every}) must be a multiple of {unit} ({what}).")
         writer = Output(
             directory, overwrite=True, vtk=vtk, attrs=attrs_of(name, settings, save_every)
         )
         writer.write(sim)
-    remaining = settings["steps"] - int(sim.state.step_count)
+        track = [_entry(scenario, sim, settings)] if checks else []
+        if checks:
+            _write_track(directory, track)
+    start = int(sim.state.step_count)
     t0 = time.perf_counter()
-    if remaining > 0:
-        # Chunks end on multiples of save_every, so a resumed run takes the same chunks.
-        first = save_every - int(sim.state.step_count) % save_every
-        first = min(first, remaining)
-        if first != save_every:
-            sim = sim.run(first, chunk=first, writer=writer, progress=progress)
-            remaining -= first
-        if remaining > 0:
-            sim = sim.run(remaining, save_every=save_every, writer=writer, progress=progress)
-        if int(sim.state.step_count) % save_every:
-            writer.write(sim)
+    if checks:
+        sim = _checked_run(sim, scenario, settings, writer, save_every, checks, track, progress)
+    else:
+        sim = _plain_run(sim, settings["steps"], writer, save_every, progress)
     wall = time.perf_counter() - t0
-    series = _series(directory, scenario, settings)
+    steps_run = int(sim.state.step_count) - start
+    series = track if checks else _series(directory, scenario, settings)
     scenario.plot(series, directory / f"{name}.png", settings)
     summary = scenario.summarize(sim, settings)
+    summary.update(scenario.report(series, settings))
     summary.update(
-        scenario=name,
-        output=str(directory),
-        wall_s=round(wall, 3),
-        steps_run=int(max(remaining, 0)),
+        scenario=name, output=str(directory), wall_s=round(wall, 3), steps_run=steps_run,
         dt=settings["dt"],
-    )
-    n_done = summary["steps"]
-    if remaining > 0 and n_done:
-        summary["us_per_particle_step"] = 1e6 * wall / max(settings["steps"], 1) / sim.state.n
+    )  # fmt: skip
+    if steps_run > 0:
+        summary["us_per_particle_step"] = 1e6 * wall / steps_run / sim.state.n
     _io._atomic_write_bytes(
         directory / "summary.json", json.dumps(summary, indent=2, default=_json).encode()
     )
     return summary
+
+
+def _plain_run(sim, total: int, writer, save_every: int, progress: bool):
+    """``total - step`` steps, snapshots every ``save_every``."""
+    remaining = total - int(sim.state.step_count)
+    if remaining <= 0:
+        return sim
+    # Chunks end on multiples of save_every, so a resumed run takes the same chunks.
+    first = min(save_every - int(sim.state.step_count) % save_every, remaining)
+    if first != save_every:
+        sim = sim.run(first, chunk=first, writer=writer, progress=progress)
+        remaining -= first
+    if remaining > 0:
+        sim = sim.run(remaining, save_every=save_every, writer=writer, progress=progress)
+    if int(sim.state.step_count) % save_every:
+        writer.write(sim)
+    return sim
+
+
+def _checked_run(sim, scenario, settings, writer, save_every, checks, track, progress):
+    """Chunks of ``checks`` steps up to ``settings["steps"]``, each followed by a track
+    entry (written at once) and a snapshot every ``save_every``, until
+    ``scenario.finished``. Chunks end on multiples of ``checks``, so a resumed run
+    takes the same chunks and writes the same track."""
+    from .._runner import _progress
+
+    total = int(settings["steps"])
+    bar = _progress(max(total - int(sim.state.step_count), 0), progress)
+    directory = writer.directory
+    try:
+        while int(sim.state.step_count) < total and not scenario.finished(track, settings):
+            step = int(sim.state.step_count)
+            n = min(checks - step % checks, total - step)
+            sim = sim.run(n, chunk=n, progress=False)
+            track.append(_entry(scenario, sim, settings))
+            _append_track(directory, track[-1])
+            if int(sim.state.step_count) % save_every == 0:
+                writer.write(sim)
+            if bar is not None:
+                bar.update(n)
+    finally:
+        if bar is not None:
+            bar.close()
+    if int(sim.state.step_count) % save_every:
+        writer.write(sim)
+    return sim
+
+
+TRACK = "track.jsonl"
+
+
+def _entry(scenario, sim, settings) -> dict:
+    st = sim.state
+    return {"step": int(st.step_count), "time_s": float(st.time), **scenario.track(sim, settings)}
+
+
+def _write_track(directory: Path, track: list[dict]) -> None:
+    lines = "".join(json.dumps(e, default=_json) + "\n" for e in track)
+    _io._atomic_write_bytes(Path(directory) / TRACK, lines.encode())
+
+
+def _append_track(directory: Path, entry: dict) -> None:
+    with open(Path(directory) / TRACK, "a") as f:
+        f.write(json.dumps(entry, default=_json) + "\n")
+
+
+def _read_track(directory: Path, up_to: int) -> list[dict]:
+    """The track entries of ``directory`` up to step ``up_to`` (those after the snapshot
+    being resumed are recomputed, identically)."""
+    path = Path(directory) / TRACK
+    if not path.exists():
+        return []
+    entries = []
+    for line in path.read_text().splitlines():
+        try:
+            entries.append(json.loads(line))
+        except json.JSONDecodeError:  # a line cut short by a kill; it is recomputed
+            break
+    return [e for e in entries if e["step"] <= up_to]
+
+
+def read_track(directory) -> list[dict]:
+    """The check-by-check track of a scenario run with checks (``track.jsonl``)."""
+    return _read_track(Path(directory), 2**62)
 
 
 # Options that only change how a run is shown or saved, not what it computes.

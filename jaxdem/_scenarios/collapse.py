@@ -196,6 +196,15 @@ class Collapse(Scenario):
             "gravity_every": int(sim.system.gravity.every),
         }
 
+    def report(self, series, settings):
+        from .._piles import SETTLED_RULE, is_settled
+
+        ke = [s["kinetic_energy_J"] for s in series]
+        return {
+            "settled": bool(is_settled(ke, series[-1]["potential_energy_J"])),
+            "settled_rule": SETTLED_RULE,
+        }
+
     def plot(self, series, path, settings):
         import matplotlib
 
@@ -220,3 +229,56 @@ class Collapse(Scenario):
                         f"{series[-1]['packing_fraction']:.2f}")  # fmt: skip
         fig.savefig(path, dpi=120)
         plt.close(fig)
+
+
+def make_progenitor(
+    n: int = 500, shape: str = "sphere", seed: int = 0, *, dtype=None, extend: int = 3,
+    progress: bool = False, **options,
+):  # fmt: skip
+    """A settled rubble pile made in memory: the ``collapse`` scenario's run with these
+    settings, continued by a fifth of its length at a time (at most ``extend``
+    times) until its kinetic energy has stopped falling
+    (:func:`jaxdem.is_settled`, checked every tenth of the run), then put at
+    rest (:func:`jaxdem.pile_at_rest`).
+
+    ``options``: further ``collapse`` settings (``dt``, ``every``, ``fraction``...;
+    equal ``dt`` and ``every`` make progenitors that stack into one
+    :class:`jaxdem.Ensemble`). Returns ``(sim, info)``: ``info`` holds
+    ``settled``, the kinetic energies at the checks, the steps run and the
+    collapse's settings.
+
+    Raises:
+        SimulationError: still not settled after ``extend`` extensions.
+    """
+    from .._errors import SimulationError
+    from .._gravity import gravity_potential_energy
+    from .._piles import SETTLED_RULE, is_settled, pile_at_rest
+
+    scenario = Collapse()
+    settings = scenario.settings(n=n, shape=shape, seed=seed, dtype=dtype, **options)
+    scenario.validate(settings)
+    sim = scenario.build(settings)
+    k = sim.system.gravity.every
+    chunk = k * max(settings["steps"] // (10 * k), 1)
+    ke = [float(sim.state.kinetic_energy())]
+    rounds = 10
+    for i in range(10 + 2 * extend):
+        sim = sim.run(chunk, chunk=chunk, progress=progress)
+        ke.append(float(sim.state.kinetic_energy()))
+        if i + 1 < rounds:
+            continue
+        st = sim.state
+        pot = float(gravity_potential_energy(st.pos, st.mass, sim.params.softening, G=G))
+        if is_settled(ke, pot):
+            info = {
+                "settled": True, "settled_rule": SETTLED_RULE, "kinetic_energy_J": ke,
+                "steps": int(st.step_count), "collapse": settings,
+            }  # fmt: skip
+            return pile_at_rest(sim), info
+        rounds += 2
+    raise SimulationError(
+        f"the collapse of {n} {shape} spheres (seed {seed}) is not settled after "
+        f"{int(sim.state.step_count)} steps ({SETTLED_RULE}; kinetic energy "
+        f"{ke[-3]:.3g} -> {ke[-1]:.3g} J). Make the progenitor with `jaxdem run collapse` "
+        "and a longer --time, and pass it with --pile."
+    )
