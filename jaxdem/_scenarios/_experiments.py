@@ -18,6 +18,7 @@ import numpy as np
 
 from .._errors import InputError
 from ._base import get_scenario
+from ._driver import _entry
 
 __all__ = ["progenitors", "experiment_ensemble", "mean_and_stderr"]
 
@@ -83,11 +84,6 @@ def experiment_ensemble(name: str, piles, *, progress: bool = False, **options) 
         "steps": step,
         "us_per_particle_step": 1e6 * wall / max(step, 1) / n / len(members),
     }
-
-
-def _entry(scenario, sim, settings) -> dict:
-    st = sim.state
-    return {"step": int(st.step_count), "time_s": float(st.time), **scenario.track(sim, settings)}
 
 
 def mean_and_stderr(values) -> tuple[float, float]:
