@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from ._vec import safe_sqrt
+
 __all__ = ["two_sum", "fast_two_sum", "two_square", "add", "difference", "gap"]
 
 
@@ -82,5 +84,6 @@ def gap(rho_hi, rho_lo, s_hi, s_lo):
     d2_lo = (t1 + t2) + (ex + ey + ez) + 2.0 * cross
     s2, s2_lo = two_square(s_hi)
     s2_lo = s2_lo + 2.0 * s_hi * s_lo
-    d = jnp.sqrt(d2 + d2_lo)
+    # safe: padded pair-list entries have rho = 0, where sqrt' = inf makes gradients NaN
+    d = safe_sqrt(d2 + d2_lo)
     return ((s2 - d2) + (s2_lo - d2_lo)) / (s_hi + d), d

@@ -170,7 +170,8 @@ def _rebound(e_n=0.7, onset="resolved"):
     return sim, 1300
 
 
-@pytest.mark.parametrize("onset", ["resolved", pytest.param("step", marks=pytest.mark.slow)])
+@pytest.mark.slow  # 30 s per law; the default suite must stay under 10 min cold
+@pytest.mark.parametrize("onset", ["resolved", "step"])
 def test_pathwise_derivative_at_contact_exit_is_the_trend(x64, onset):
     """d v_out / d e_n against the secant over e_n in 0.65..0.75 (the exit moves by
     tens of steps). Resolved onset (default): 0.99985 against 0.99974 (1.1e-4). The

@@ -509,6 +509,7 @@ def test_history_survives_rebuilds_tiny_vs_large_skin():
         assert_close_state(a.state, b.state, atol=1e-7)
 
 
+@pytest.mark.slow  # 25 s; the default suite must stay under 10 min cold
 def test_history_survives_explicit_rebuild_and_matters():
     """Rebuild mid-contact under the tiny-skin config (the pair moves in the
     list): the history moves bit for bit and the motion continues as if

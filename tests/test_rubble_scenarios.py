@@ -26,6 +26,7 @@ def pile_file(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow  # a progenitor (30 s) and a run each; the default suite stays < 10 min
 def test_progenitor_is_settled_and_at_rest(pile_file):
     """The made pile stopped losing kinetic energy (the rule's own check) and is at rest:
     no momentum, no spin, centre at the origin."""
@@ -39,6 +40,7 @@ def test_progenitor_is_settled_and_at_rest(pile_file):
     assert 0.3 < shape.bulk_density / 2700.0 < 0.8  # a packing of spheres
 
 
+@pytest.mark.slow  # a progenitor (30 s) and a run each; the default suite stays < 10 min
 def test_spin_up_stops_at_disruption_and_resumes_bit_for_bit(pile_file, tmp_path):
     """A fast spin-up (0.5 critical spins per critical period from 0.9) stops at the
     first check where the bulk radius grew 5% or 5% of the mass was shed; the
@@ -66,6 +68,7 @@ def test_spin_up_stops_at_disruption_and_resumes_bit_for_bit(pile_file, tmp_path
     assert resumed[key] == full[key]
 
 
+@pytest.mark.slow  # a progenitor (30 s) and a run each; the default suite stays < 10 min
 def test_flyby_records_distance_and_outcome(pile_file, tmp_path):
     """The flyby passes pericentre at q (to the check spacing), normalises by the
     closed-form Roche distance and reports the outcome back at its start."""
