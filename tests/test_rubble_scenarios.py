@@ -58,6 +58,7 @@ def test_spin_up_stops_at_disruption_and_resumes_bit_for_bit(pile_file, tmp_path
     # spin-up shortens the period while the pile holds together
     assert track[1]["period_s"] < track[0]["period_s"]
     assert (tmp_path / "full" / "spin-up.png").exists()
+    assert (tmp_path / "full" / "pile.png").exists()  # before and after
     settings = json.loads((tmp_path / "full" / "summary.json").read_text())
     assert settings["steps_run"] == track[-1]["step"]
 
@@ -90,7 +91,7 @@ def test_flyby_records_distance_and_outcome(pile_file, tmp_path):
     assert set(out["final"]) >= {"mass_fraction", "axes_m", "period_s"}
     if out["disrupted"]:
         assert out["disruption_ratio_percent"] >= 100 * q / out["roche_m"] * (1 - 1e-9)
-    assert (tmp_path / "t" / "tidal.png").exists()
+    assert (tmp_path / "t" / "tidal.png").exists() and (tmp_path / "t" / "pile.png").exists()
 
 
 def test_flyby_distance_matches_the_orbit(x64):

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -98,6 +99,44 @@ def remnant_track(sim, settings) -> dict:
         "axes_m": [float(x) for x in b.axes],
         "com_m": [float(x) for x in b.com],
     }
+
+
+def pile_picture(directory, path, title: str) -> None:
+    """PNG of the pile before (first snapshot) and after (latest) the experiment,
+    projected on the progenitor's longest and shortest principal axes about each
+    remnant's centre; grains coloured by body, shed ones grey."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .. import _io
+    from .._bulk import bulk_shape
+    from .._checkpoint import load_simulation
+
+    snaps = _io.list_snapshots(directory)
+    if not snaps:
+        return
+    sims = [load_simulation(snaps[0])[0], load_simulation(snaps[-1])[0]]
+    shapes = [bulk_shape(sim, G=float(sim.params.G)) for sim in sims]
+    axes = shapes[0].directions[:, [0, 2]]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4.8), constrained_layout=True)
+    for a, sim, shape, label in zip(ax, sims, shapes, ("before", "after"), strict=True):
+        st = sim.state
+        pos = np.asarray(st.pos, np.float64) + np.asarray(st.pos_lo, np.float64)
+        xy = (pos - shape.com) @ axes
+        member = np.zeros(len(pos), bool)
+        member[shape.members] = True
+        body = np.asarray(st.body)
+        a.scatter(*xy[~member].T, s=6, color="0.6", label="shed")
+        a.scatter(*xy[member].T, s=6, c=body[member] % 10, cmap="tab10", label="largest remnant")
+        a.set_aspect("equal")
+        a.set(xlabel="along the longest axis [m]", ylabel="along the shortest axis [m]")
+        a.set_title(f"{label}: t = {float(st.time):.4g} s, remnant {shape.mass_fraction:.0%}")
+    ax[1].legend(loc="upper right", fontsize=8)
+    fig.suptitle(title)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def shed_of(entry) -> float:
@@ -251,3 +290,5 @@ class SpinUp(Scenario):
         ax.legend()
         fig.savefig(path, dpi=120)
         plt.close(fig)
+        path = Path(path)
+        pile_picture(path.parent, path.parent / "pile.png", "spin-up: the pile before and after")

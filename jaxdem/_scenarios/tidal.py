@@ -22,12 +22,19 @@ at its starting distance: remnant mass fraction, shape and spin.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
 from .._errors import InputError
 from ._base import Scenario
-from .spin_up import add_pile_arguments, check_pile_settings, first_crossing, progenitor
+from .spin_up import (
+    add_pile_arguments,
+    check_pile_settings,
+    first_crossing,
+    pile_picture,
+    progenitor,
+)
 
 G = 6.674e-11  # jaxdem.G_SI (a literal: `--help` needs no JAX)
 M_EARTH = 5.972e24  # kg
@@ -183,3 +190,5 @@ class Tidal(Scenario):
         ax.legend()
         fig.savefig(path, dpi=120)
         plt.close(fig)
+        path = Path(path)
+        pile_picture(path.parent, path.parent / "pile.png", "flyby: the pile before and after")
