@@ -113,7 +113,8 @@ def test_gradient_through_ten_thousand_steps_with_checkpointing(x64, sim):
         assert abs(grad[i] - fd) <= 1e-4 * abs(fd), f"d/d{LABELS[i]}: {grad[i]} vs {fd}"
 
 
-@pytest.mark.parametrize("friction", ["cundall", pytest.param("reset", marks=pytest.mark.slow)])
+@pytest.mark.slow  # 40 s of compilation per law; the default suite must stay under 10 min cold
+@pytest.mark.parametrize("friction", ["cundall", "reset"])
 def test_gradients_finite_at_contact_onset_and_at_rest(x64, friction):
     """A sphere exactly touching the floor (overlap 0) at rest: every gradient is finite."""
     mat = jd.Material(k_n=1e3, e_n=0.5, e_t=0.5, mu_s=0.3, mu_r=0.1, mu_t=0.1)
