@@ -127,13 +127,13 @@ def test_bad_experiment_settings_are_refused_before_any_work(tmp_path, name, bad
 def test_pile_at_rest_keeps_its_radius_over_a_default_experiment():
     """With no spin-up and no planet, the default progenitor's bulk radius stays
     within 0.5% (the tidal threshold, the tighter of the two) over the length of
-    the default spin-up (from 0.8 to 1.5 critical spins at 0.05 per period: 14
-    critical periods), checked every critical period."""
+    the default spin-up (531,000 steps, 11.3 critical periods, measured to its
+    disruption; the flyby is 83,603 steps), checked every critical period."""
     sim, _ = jd.make_progenitor()
     r0 = jd.bulk_shape(sim).bulk_radius
     p_crit = jd.bulk_shape(sim).critical_period
     k = sim.system.gravity.every
     chunk = k * max(1, round(p_crit / float(sim.params.dt) / k))
-    for _ in range(14):
+    for _ in range(11):
         sim = sim.run(chunk, chunk=chunk, progress=False)
         assert abs(jd.bulk_shape(sim).bulk_radius / r0 - 1) < 0.005
