@@ -149,7 +149,34 @@ def first_crossing(track, threshold):
     return next((e for e in track if e["growth"] >= threshold), None)
 
 
-class SpinUp(Scenario):
+class PileExperiment(Scenario):
+    """What ``spin-up`` and ``tidal`` share: a progenitor (``--pile`` or made), then the
+    subclass's ``prepare``; checks every ``settings["check_steps"]``."""
+
+    def build(self, settings):
+        self.validate(settings)
+        return self.prepare(*progenitor(settings), settings)
+
+    def prepare(self, sim, shape, settings):
+        """The experiment on the progenitor ``sim`` (at rest; ``shape`` its
+        :class:`jaxdem.BulkShape`) for the settings (``progenitor`` recorded them)."""
+        raise NotImplementedError
+
+    def check_every(self, settings):
+        return settings["check_steps"]
+
+    @staticmethod
+    def set_checks(sim, settings, interval_s: float, duration_s: float) -> None:
+        """``check_steps``: ``interval_s`` in whole gravity kick intervals; ``steps`` (unless
+        given): ``duration_s`` in whole checks."""
+        k, dt = sim.system.gravity.every, settings["dt"]
+        check = k * max(1, round(interval_s / dt / k))
+        if settings.get("steps") is None:
+            settings["steps"] = check * max(1, math.ceil(duration_s / dt / check))
+        settings["check_steps"] = int(check)
+
+
+class SpinUp(PileExperiment):
     name = "spin-up"
     description = "a rubble pile spun up by constant angular-momentum increments until it sheds"
 
@@ -201,13 +228,7 @@ class SpinUp(Scenario):
                 f"--checks must be >= 1 per critical period, got {settings['checks']}."
             )
 
-    def build(self, settings):
-        self.validate(settings)
-        return self.prepare(*progenitor(settings), settings)
-
     def prepare(self, sim, shape, settings):
-        """The spin-up of the progenitor ``sim`` (at rest; ``shape`` its
-        :class:`jaxdem.BulkShape`) for the settings (``progenitor`` recorded them)."""
         from .._piles import with_spin_up
         from .._spinup import pile_frame, spin_up_kick
 
@@ -221,16 +242,10 @@ class SpinUp(Scenario):
         sim = dataclasses.replace(sim, state=kick).initialized()
         rate = settings["rate"] * i_max * omega_crit / p_crit  # [kg m^2 / s^2]
         sim = with_spin_up(sim, rate * axis)
-        k = sim.system.gravity.every
-        check = k * max(1, round(p_crit / settings["checks"] / settings["dt"] / k))
-        if settings.get("steps") is None:
-            t_max = (settings["max_spin"] - settings["start"]) / settings["rate"] * p_crit
-            settings["steps"] = check * max(1, math.ceil(t_max / settings["dt"] / check))
-        settings.update(check_steps=int(check), dL_rate=rate, I_max=i_max, axis=axis.tolist())
+        t_max = (settings["max_spin"] - settings["start"]) / settings["rate"] * p_crit
+        self.set_checks(sim, settings, p_crit / settings["checks"], t_max)
+        settings.update(dL_rate=rate, I_max=i_max, axis=axis.tolist())
         return sim
-
-    def check_every(self, settings):
-        return settings["check_steps"]
 
     def track(self, sim, settings):
         return remnant_track(sim, settings)

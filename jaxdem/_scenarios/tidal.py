@@ -27,13 +27,12 @@ from pathlib import Path
 import numpy as np
 
 from .._errors import InputError
-from ._base import Scenario
 from .spin_up import (
+    PileExperiment,
     add_pile_arguments,
     check_pile_settings,
     first_crossing,
     pile_picture,
-    progenitor,
 )
 
 G = 6.674e-11  # jaxdem.G_SI (a literal: `--help` needs no JAX)
@@ -59,7 +58,7 @@ def distance_at(t: float, settings) -> float:
     return a * (e * math.cosh(h) - 1.0)
 
 
-class Tidal(Scenario):
+class Tidal(PileExperiment):
     name = "tidal"
     description = "a rubble pile flies past the Earth on a hyperbola and is reshaped by tides"
 
@@ -100,13 +99,7 @@ class Tidal(Scenario):
                 f"--q ({settings['q']})."
             )
 
-    def build(self, settings):
-        self.validate(settings)
-        return self.prepare(*progenitor(settings), settings)
-
     def prepare(self, sim, shape, settings):
-        """The flyby of the progenitor ``sim`` (at rest; ``shape`` its
-        :class:`jaxdem.BulkShape`) for the settings."""
         from .._piles import flyby, with_encounter
 
         gm, q = G * M_EARTH, settings["q"] * R_EARTH
@@ -115,21 +108,14 @@ class Tidal(Scenario):
         sim = with_encounter(sim, enc)
         d_roche = roche_distance(shape.bulk_density)
         v_peri = math.sqrt(settings["v_inf"] ** 2 + 2.0 * gm / q)
-        dt = settings["dt"]
-        k = sim.system.gravity.every
-        check = k * max(1, round(settings["resolution"] * d_roche / v_peri / dt / k))
-        if settings.get("steps") is None:
-            settings["steps"] = check * max(1, math.ceil(2.0 * enc.t_peri / dt / check))
+        self.set_checks(sim, settings, settings["resolution"] * d_roche / v_peri, 2.0 * enc.t_peri)
         # Tidal stretching at the start against the pile's surface gravity.
         ratio = 2.0 * gm * shape.bulk_radius / start**3 / (G * shape.mass / shape.bulk_radius**2)
         settings.update(
-            check_steps=int(check), t_peri_s=float(enc.t_peri), roche_m=d_roche,
-            v_peri=v_peri, tidal_to_self_gravity_at_start=ratio,
+            t_peri_s=float(enc.t_peri), roche_m=d_roche, v_peri=v_peri,
+            tidal_to_self_gravity_at_start=ratio,
         )  # fmt: skip
         return sim
-
-    def check_every(self, settings):
-        return settings["check_steps"]
 
     def track(self, sim, settings):
         from .spin_up import remnant_track
