@@ -18,7 +18,7 @@ distance, in percent.
 
     python benchmarks/applications.py [--experiment spin-up|tidal|both]
         [--shapes sphere,dumbbell,...] [--n 300] [--realizations 4] [--rate 0.05]
-        [--quick]
+        [--max-spin 1.5] [--quick]
 """
 
 from __future__ import annotations
@@ -80,6 +80,9 @@ def main():
     parser.add_argument("--n", type=int, default=None, help="member spheres per pile (300)")
     parser.add_argument("--realizations", type=int, default=None, help="per composition (4)")
     parser.add_argument("--rate", type=float, default=None, help="spin-up rate (0.05)")
+    parser.add_argument(
+        "--max-spin", type=float, default=None, help="spin-up step limit, in critical spins (1.5)"
+    )
     args = parser.parse_args()
     import jax
 
@@ -92,14 +95,18 @@ def main():
     shapes = [s.strip() for s in args.shapes.split(",") if s.strip()]
     experiments = ["spin-up", "tidal"] if args.experiment == "both" else [args.experiment]
     record = {"bench": "applications", "device": device_kind(), "dtype": args.dtype,
-              "members": m, "n_spheres": n, "rate": rate,
+              "members": m, "n_spheres": n, "rate": rate, "max_spin": args.max_spin or 1.5,
               "critical_spin_ratio": {}, "disruption_ratio": {}, "wall_s": {}}  # fmt: skip
     for shape in shapes:
         t0 = time.perf_counter()
         piles = progenitors(n, shape, m)
         record["wall_s"][f"progenitors/{shape}"] = round(time.perf_counter() - t0, 1)
         for name in experiments:
-            opts = {"rate": rate, "start": 0.9 if args.quick else 0.5} if name == "spin-up" else {}
+            opts = {}
+            if name == "spin-up":
+                opts = {"rate": rate, "start": 0.9 if args.quick else 0.5}
+                if args.max_spin is not None:
+                    opts["max_spin"] = args.max_spin
             result = experiment_ensemble(name, piles, **opts)
             key = f"{name}/{shape}"
             record["wall_s"][key] = round(result["wall_s"], 1)

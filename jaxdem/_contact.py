@@ -17,10 +17,10 @@ from __future__ import annotations
 from typing import Literal, NamedTuple
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 from jax import Array
 
+from . import _fusion
 from . import _vec as V
 from ._errors import InputError
 from ._material import Material, damping_factor
@@ -203,7 +203,7 @@ def contact_law(
     c_t = damping_factor(mat.e_t) * jnp.sqrt(mat.k_t / mat.k_n) * sqrt_km
     # Stage boundary: XLA would otherwise fuse (and so recompute) everything
     # above into each of the many outputs below; materialising is far cheaper.
-    slip, u_t, f_n_mag, c_n, c_t, spin_angle = jax.lax.optimization_barrier(
+    slip, u_t, f_n_mag, c_n, c_t, spin_angle = _fusion.stage(
         (slip, u_t, f_n_mag, c_n, c_t, spin_angle)
     )
     f_n = n_hat * (-f_n_mag)
@@ -219,7 +219,7 @@ def contact_law(
         f_t = V.where(over, sliding, trial)
         slip = V.where(over, slip * 0.0, slip)
 
-    f_t, slip = jax.lax.optimization_barrier((f_t, slip))  # next stage boundary
+    f_t, slip = _fusion.stage((f_t, slip))  # next stage boundary
 
     moment = f_t * 0.0
     roll, twist = hist.roll, hist.twist
@@ -243,7 +243,7 @@ def contact_law(
         moment = moment + n_hat * m_q
 
     if model.rolling or model.twisting:
-        moment, roll, twist = jax.lax.optimization_barrier((moment, roll, twist))
+        moment, roll, twist = _fusion.stage((moment, roll, twist))
     zero = f_t * 0.0
     force = V.where(touching, f_n + f_t, zero)
     f_t = V.where(touching, f_t, zero)

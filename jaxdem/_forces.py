@@ -23,6 +23,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from . import _floatpair as fp
+from . import _fusion
 from . import _vec as V
 from ._contact import ContactGeometry, ContactHistory, ContactModel, contact_law
 from ._material import Material
@@ -94,9 +95,9 @@ def pair_forces(
     valid = hi < n
     a = particles.take(jnp.minimum(lo, n - 1))
     b = particles.take(jnp.minimum(hi, n - 1))
-    # XLA's CPU backend does not fuse sibling outputs: every output of a fused
-    # graph recomputes the whole graph. Barriers between the stages below keep
-    # each stage small (measured: ~2x faster step).
+    # XLA's CPU backend duplicates a shared producer into every consumer's loop:
+    # without boundaries every output would recompute the whole law. Stages
+    # (``_fusion.stage``) keep each recomputed graph small.
     rho_hi, rho_err = fp.two_sum(b.pos, -a.pos)
     rho_hi = minimum_image(rho_hi, cfg)
     rho_lo = rho_err + (b.pos_lo - a.pos_lo)
@@ -105,12 +106,12 @@ def pair_forces(
         a.radius, b.radius, a.mass, b.mass, a.spin, b.spin, b.vel - a.vel,
         rho_hi, rho_lo, s_sum, s_err + (a.radius_lo + b.radius_lo),
     )  # fmt: skip
-    gathered = jax.lax.optimization_barrier(gathered)
+    gathered = _fusion.stage(gathered)
     s_lo, s_hi, m_lo, m_hi, w_lo, w_hi, dv, rho_hi, rho_lo, s_sum, s_sum_lo = gathered
     # the overlap rounded at its own scale, not the distance's (``_floatpair.gap``)
     gap, d = fp.gap(rho_hi, rho_lo, s_sum, s_sum_lo)
     n_hat = (rho_hi + rho_lo) * V.safe_div(1.0, d)
-    n_hat, d, gap = jax.lax.optimization_barrier((n_hat, d, gap))
+    n_hat, d, gap = _fusion.stage((n_hat, d, gap))
     overlap = jnp.where(valid, gap, 0.0)
     l_lo = V.safe_div(s_lo**2 - s_hi**2 + d**2, 2.0 * d)
     l_hi = d - l_lo
@@ -125,13 +126,11 @@ def pair_forces(
         r_eff=s_lo * s_hi / (s_lo + s_hi),
         mass=m_lo * m_hi / (m_lo + m_hi),
     )
-    geom, l_lo, l_hi = jax.lax.optimization_barrier((geom, l_lo, l_hi))
+    geom, l_lo, l_hi = _fusion.stage((geom, l_lo, l_hi))
     force, f_t, moment, hist = contact_law(model, mat, dt, geom, hist)
-    # Materialise the law's results once; without the barrier XLA fuses the
+    # Materialise the law's results once; without the stage XLA fuses the
     # whole law into every consumer below and evaluates it many times over.
-    force, f_t, moment, n_hat, l_lo, l_hi = jax.lax.optimization_barrier(
-        (force, f_t, moment, n_hat, l_lo, l_hi)
-    )
+    force, f_t, moment, n_hat, l_lo, l_hi = _fusion.stage((force, f_t, moment, n_hat, l_lo, l_hi))
     lever = V.cross(n_hat, f_t)
     total_force = _segment(force, lo, n) - _segment(force, hi, n)
     total_torque = _segment(lever * l_lo + moment, lo, n) + _segment(lever * l_hi - moment, hi, n)
@@ -187,7 +186,7 @@ def wall_forces(
     )
     mat = jax.tree.map(lambda x: x[wall_w], walls.material)
     force, f_t, moment, hist = contact_law(model, mat, dt, geom, hist)
-    force, f_t, moment, dist = jax.lax.optimization_barrier((force, f_t, moment, dist))
+    force, f_t, moment, dist = _fusion.stage((force, f_t, moment, dist))
     torque = V.cross(n_hat, f_t) * dist + moment
     touching = overlap > 0
     ratio = jnp.max(jnp.where(touching, overlap / s, 0.0), initial=0.0)

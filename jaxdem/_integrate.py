@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from . import _floatpair as fp
+from . import _fusion
 from . import _neighbors as nb
 from ._bodies import body_sums, member_motion, momentum_of, spin_from_momentum
 from ._contact import ContactHistory
@@ -210,7 +211,7 @@ def _step_bodies(state: State, params: Params, system: System, field_step) -> St
         # Materialise the rotation once: XLA's CPU backend would otherwise fuse the
         # solver step into each of the members' many consumers and repeat it there
         # (measured on the settled cubes: 3.6 ms a step against 2.7 ms).
-        quat, w_rot, com, com_lo = jax.lax.optimization_barrier((quat, w_rot, com, com_lo))
+        quat, w_rot, com, com_lo = _fusion.stage((quat, w_rot, com, com_lo))
     time, time_lo = fp.add(state.time, state.time_lo, dt)
     spin_pred = quat_rotate(quat, w_rot + spin_from_momentum(b, quat, half * b.torque))
     pos, v_pred, w_pred, arm = member_motion(

@@ -1,0 +1,43 @@
+"""Fusion boundaries for the step: values computed once and read from memory.
+
+XLA fuses elementwise graphs into loops, and on the CPU backend a producer
+shared by several consumers is *duplicated* into each consumer's loop. In a
+contact law whose stages feed ~20 outputs that means the whole law is
+re-evaluated per output. ``jax.lax.optimization_barrier`` does not stop
+this: XLA:CPU (jaxlib 0.10.2) removes the barriers and fuses across them
+(measured on the compiled HLO of the box-fill step: 153 Mflop per contact
+evaluation with barriers, 32 Mflop with stages; ``benchmarks/README.md``).
+
+:func:`stage` puts the values behind a ``lax.cond`` instead: fusion never
+crosses a conditional, so the stage's outputs are materialised once. The
+predicate is always true (``(bits | 1) != 0`` of one element), so the other
+branch is never taken and the values pass through unchanged, under ``jit``,
+``grad``, ``jvp`` and ``vmap`` alike; it only has to be something XLA cannot
+prove constant, or the conditional (and the boundary) would be folded away.
+Under ``vmap`` the predicate is batched and the cond becomes a select, which
+fuses again: ensembles keep today's cost, no more.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+__all__ = ["stage"]
+
+
+_INT = {2: jnp.int16, 4: jnp.int32, 8: jnp.int64}
+
+
+def _always_true(tree):
+    leaf = jnp.ravel(jax.tree.leaves(tree)[0])[0]
+    if jnp.issubdtype(leaf.dtype, jnp.floating):
+        leaf = lax.bitcast_convert_type(leaf, _INT[leaf.dtype.itemsize])
+    return (leaf.astype(jnp.int32) | 1) != 0
+
+
+def stage(tree):
+    """``tree`` unchanged, computed once: a boundary XLA's fusion does not cross."""
+    zeros = lambda t: jax.tree.map(jnp.zeros_like, t)  # noqa: E731 (never taken)
+    return lax.cond(_always_true(tree), lambda t: t, zeros, tree)

@@ -1,0 +1,38 @@
+"""``_fusion.stage``: an identity under every transformation, and a real fusion boundary."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxdem._fusion import stage
+
+
+def _law(x, y):
+    a = stage(jnp.sin(x) * jnp.cos(y) + jnp.exp(x * y))
+    return a * 2.0, a + 1.0, a - 3.0, a * y
+
+
+def test_stage_is_the_identity_under_jit_grad_jvp_vmap(dtype):
+    x = jnp.linspace(-1.0, 1.0, 7, dtype=dtype)
+    tree = {"a": x, "b": (x * 2, jnp.arange(7))}
+    out = jax.jit(stage)(tree)
+    for got, want in zip(jax.tree.leaves(out), jax.tree.leaves(tree), strict=True):
+        np.testing.assert_array_equal(got, want)
+    # zero, negative zero and NaN as the element the predicate reads
+    for first in (0.0, -0.0, np.nan):
+        y = x.at[0].set(first)
+        np.testing.assert_array_equal(jax.jit(stage)(y), y)
+    f = lambda v: jnp.sum(stage(jnp.sin(v) * v) ** 2)  # noqa: E731
+    g = lambda v: jnp.sum((jnp.sin(v) * v) ** 2)  # noqa: E731
+    np.testing.assert_allclose(jax.grad(f)(x), jax.grad(g)(x), rtol=1e-6)
+    t = jnp.ones_like(x)
+    np.testing.assert_allclose(jax.jvp(f, (x,), (t,))[1], jax.jvp(g, (x,), (t,))[1], rtol=1e-6)
+    batch = jnp.stack([x, -x, x * 0.5])
+    np.testing.assert_allclose(jax.vmap(f)(batch), jax.vmap(g)(batch), rtol=1e-6)
+
+
+def test_stage_keeps_a_shared_producer_out_of_its_consumers():
+    """The compiled program evaluates the staged ``sin`` once, not once per consumer."""
+    x = jnp.ones(1000)
+    text = jax.jit(_law).lower(x, x).compile().as_text()
+    assert text.count(" sine(") == 1, text
