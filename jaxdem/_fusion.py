@@ -11,11 +11,14 @@ evaluation with barriers, 32 Mflop with stages; ``benchmarks/README.md``).
 :func:`stage` puts the values behind a ``lax.cond`` instead: fusion never
 crosses a conditional, so the stage's outputs are materialised once. The
 predicate is always true (``(bits | 1) != 0`` of one element), so the other
-branch is never taken and the values pass through unchanged, under ``jit``,
-``grad``, ``jvp`` and ``vmap`` alike; it only has to be something XLA cannot
-prove constant, or the conditional (and the boundary) would be folded away.
-Under ``vmap`` the predicate is batched and the cond becomes a select, which
-fuses again: ensembles keep today's cost, no more.
+branch is never taken and the values pass through unchanged; it only has to
+be something XLA cannot prove constant, or the conditional (and the
+boundary) would be folded away. Under ``vmap`` a plain cond would get a
+batched predicate and turn into a select, which fuses again: the batching
+rule (``jax.custom_batching.custom_vmap``) reads the predicate from the
+whole batch instead, so ensembles keep the boundary. Derivatives pass
+straight through (``jax.custom_jvp``: the tangent of the identity is the
+identity), in forward and reverse mode.
 """
 
 from __future__ import annotations
@@ -37,7 +40,27 @@ def _always_true(tree):
     return (leaf.astype(jnp.int32) | 1) != 0
 
 
-def stage(tree):
-    """``tree`` unchanged, computed once: a boundary XLA's fusion does not cross."""
+def _cond(tree):
     zeros = lambda t: jax.tree.map(jnp.zeros_like, t)  # noqa: E731 (never taken)
     return lax.cond(_always_true(tree), lambda t: t, zeros, tree)
+
+
+@jax.custom_batching.custom_vmap
+def _boundary(tree):
+    return _cond(tree)
+
+
+@_boundary.def_vmap
+def _boundary_batched(axis_size, in_batched, tree):
+    return _cond(tree), in_batched[0]
+
+
+@jax.custom_jvp
+def stage(tree):
+    """``tree`` unchanged, computed once: a boundary XLA's fusion does not cross."""
+    return _boundary(tree)
+
+
+@stage.defjvp
+def _stage_jvp(primals, tangents):
+    return stage(primals[0]), tangents[0]

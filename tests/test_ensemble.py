@@ -64,14 +64,15 @@ def test_rebuild_is_one_cond_for_the_ensemble_not_a_select():
     names = _primitives(jaxpr.jaxpr, [])
     assert "cond" in names and "psum" in names
 
-    # Plain vmap of the single-run step turns the rebuild cond into a select.
+    # Plain vmap of the single-run step turns the rebuild cond into a select
+    # (the conds left are the contact law's fusion stages, ``_fusion.stage``).
     single = jd.Ensemble.stack(sims).member(0).system
     from jaxdem._runner import _evolve
 
     plain = jax.make_jaxpr(jax.vmap(lambda s, p: _evolve(s, p, single, 4)[0]))(
         ens.state, ens.params
     )
-    assert "cond" not in _primitives(plain.jaxpr, [])
+    assert _primitives(plain.jaxpr, []).count("cond") < names.count("cond")
 
 
 @pytest.mark.slow  # about a minute on a cold compilation cache

@@ -36,3 +36,26 @@ def test_stage_keeps_a_shared_producer_out_of_its_consumers():
     x = jnp.ones(1000)
     text = jax.jit(_law).lower(x, x).compile().as_text()
     assert text.count(" sine(") == 1, text
+    batched = jnp.ones((4, 1000))  # an ensemble keeps the boundary
+    text = jax.jit(jax.vmap(_law)).lower(batched, batched).compile().as_text()
+    assert text.count(" sine(") == 1, text
+
+
+def test_stage_composes_with_vmap_and_both_derivative_modes():
+    def f(v, staged=True):
+        a = jnp.sin(v) * v
+        a = stage(a) if staged else a
+        return jnp.sum(jnp.stack([a * 2.0, a * a, jnp.exp(a)]) ** 2)
+
+    v = jnp.linspace(-1.0, 1.0, 5)
+    batch = jnp.stack([v, 2.0 * v, -v])
+    plain = lambda w: f(w, staged=False)  # noqa: E731
+    for transform in (
+        jax.grad,
+        jax.hessian,
+        lambda h: jax.vmap(jax.grad(h)),
+        lambda h: jax.grad(lambda w: jnp.sum(jax.vmap(h)(w))),
+        lambda h: jax.jacfwd(jax.vmap(h)),
+    ):
+        arg = v if transform in (jax.grad, jax.hessian) else batch
+        np.testing.assert_allclose(transform(f)(arg), transform(plain)(arg), rtol=1e-5)
