@@ -66,6 +66,12 @@ class NeighborConfig(eqx.Module):
         periodic_box: box side lengths for a periodic domain ``[0, L)^3``,
             or ``None`` for free space.
         backend: ``"cell"``, ``"brute"`` or ``"jaxmd"``.
+        n_large: the last ``n_large`` particles are much larger than the rest
+            (a boulder or an intruder in a bed of grains; ``"cell"`` backend):
+            the cells are sized for the others, and every particle is tested
+            against the large ones directly (``n_large`` extra candidates per
+            particle), instead of cells of twice the largest radius holding
+            hundreds of grains each. ``Simulation.create`` sets it.
     """
 
     capacity: int = eqx.field(static=True)
@@ -77,6 +83,7 @@ class NeighborConfig(eqx.Module):
     table_size: int = eqx.field(static=True, default=1 << 14)
     periodic_box: tuple[float, float, float] | None = eqx.field(static=True, default=None)
     backend: Literal["cell", "brute", "jaxmd"] = eqx.field(static=True, default="cell")
+    n_large: int = eqx.field(static=True, default=0)
 
     def __check_init__(self):
         if self.backend not in ("cell", "brute", "jaxmd"):
@@ -180,6 +187,30 @@ def _compact(cand, mask, n, capacity):
         .set(cand.reshape(-1).astype(jnp.int32), mode="drop")
     )
     return idx.reshape(capacity, n), jnp.max(count, initial=0)
+
+
+def large_tail(radius, skin: float = 0.0, most: int = 64) -> int:
+    """How many of the last particles are *large*: each more than twice the radius of
+    every particle before them (at most ``most``; 0 if none). Their pairs are found
+    directly, not through cells (:class:`NeighborConfig` ``n_large``)."""
+    r = np.asarray(radius, np.float64)
+    n = r.shape[0]
+    if n < 2:
+        return 0
+    tail_min = np.minimum.accumulate(r[::-1])[::-1]  # min of r[i:]
+    head_max = np.maximum.accumulate(r)  # max of r[:i + 1]
+    for k in range(min(most, n - 1), 0, -1):
+        if tail_min[n - k] > 2.0 * head_max[n - k - 1]:
+            return k
+    return 0
+
+
+def cell_reach(radius, cfg: NeighborConfig) -> float:
+    """The smallest cell side that finds every pair of the cell search: twice the
+    largest radius among the particles binned for pairs (the small ones), plus the skin."""
+    r = np.asarray(radius, np.float64)
+    r = r[: r.shape[0] - cfg.n_large] if cfg.n_large and cfg.backend == "cell" else r
+    return 2.0 * float(np.max(r, initial=0.0)) + cfg.skin
 
 
 def _pair_mask(pos_t, radius, body, cand, cfg, margin):
@@ -308,6 +339,14 @@ def build(
     # larger: the contact law acts from half a step's travel before contact.
     margin = jnp.maximum(cfg.skin, reach)
     mask = _pair_mask(pos_t, radius, body, cand, cfg, margin)
+    if cfg.n_large and cfg.backend == "cell":
+        # cells pair the small particles; every particle meets the large ones directly
+        first = n - cfg.n_large
+        mask = mask & (cand < first) & (jnp.arange(n)[None, :] < first)
+        large = jnp.arange(first, n, dtype=jnp.int32)[:, None]
+        extra = jnp.broadcast_to(large, (cfg.n_large, n))
+        cand = jnp.concatenate([cand, extra])
+        mask = jnp.concatenate([mask, _pair_mask(pos_t, radius, body, extra, cfg, margin)])
     idx, max_count = _compact(cand, mask, n, cfg.capacity)
     lo, hi, _, n_pairs = _flatten_pairs(idx, cfg.pair_capacity)
     wall_p, wall_w, n_wall = _wall_candidates(pos, radius, wall_pos, wall_normal, cfg, margin)

@@ -372,7 +372,9 @@ class Simulation(eqx.Module):
     ) -> Simulation:
         """Build a simulation of free spheres from arrays (SI units).
 
-        ``skin`` defaults to 20% of the largest radius. ``rolling`` and
+        ``skin`` defaults to 20% of the largest radius (of the small ones when a
+        few particles much larger than the rest come last, which the neighbour
+        search then tests directly: ``NeighborConfig.n_large``). ``rolling`` and
         ``twisting`` (default ``None``) follow the parameters wherever they
         are known: on when any ``mu_r`` / ``mu_t`` is nonzero, also after
         :func:`jaxdem.set_param`, and always under ``jax.grad`` or ``vmap``
@@ -450,20 +452,22 @@ class Simulation(eqx.Module):
             twisting=twisting, clip_attractive=clip_attractive, onset=onset,
         )  # fmt: skip
         rotation = _build("rotation", rotation, RotationSolver, method=rotation)
-        r_max = float(np.max(arrays.radius))
-        skin = 0.2 * r_max if skin is None else _scalar("skin", skin, "a length in m")
+        n = arrays.n
+        # A few large particles last (an intruder, a boulder): cells sized for the rest.
+        n_large = nb.large_tail(arrays.radius) if neighbor_backend == "cell" else 0
+        r_cell = float(np.max(arrays.radius[: n - n_large]))
+        skin = 0.2 * r_cell if skin is None else _scalar("skin", skin, "a length in m")
         if not skin >= 0:
             raise InputError(f"skin must be >= 0 [m], got {skin}.")
         box = None if periodic_box is None else _periodic_box(periodic_box)
-        n = arrays.n
         has_walls = walls is not None and walls.count > 0
         cfg = _build(
             "neighbor_backend", neighbor_backend, NeighborConfig,
             capacity=int(capacity or 8), pair_capacity=max(4 * n, 64),
             wall_capacity=max(n, 16) if has_walls else 1, skin=skin,
-            cell_size=2.0 * r_max + skin, cell_capacity=8,
+            cell_size=2.0 * r_cell + skin, cell_capacity=8,
             table_size=1 << max(10, int(math.ceil(math.log2(8 * n)))),  # few collisions
-            periodic_box=box, backend=neighbor_backend,
+            periodic_box=box, backend=neighbor_backend, n_large=n_large,
         )  # fmt: skip
         grav = _gravity_config(self_gravity, point_masses)
         wall_material = walls.material if has_walls else None
@@ -512,7 +516,7 @@ class Simulation(eqx.Module):
         """
         st, walls = self.state, self.params.walls
         cfg = self.system.neighbors
-        reach = 2.0 * float(np.max(np.asarray(st.radius))) + cfg.skin
+        reach = nb.cell_reach(st.radius, cfg)
         if cfg.cell_size < reach:  # radii grew, or a hand-made config: never miss a pair
             cfg = dataclasses.replace(cfg, cell_size=reach)
         wall_pos = walls.position(st.time)

@@ -170,6 +170,37 @@ def test_backend_matches_bruteforce(backend, kind, periodic_box):
         assert len(direct) < len(listed_pairs(nbrs))
 
 
+@pytest.mark.parametrize("periodic_box", [None, BOX], ids=["free", "periodic"])
+def test_large_particles_last_are_paired_directly(periodic_box):
+    """Two intruders (six times the grains' radius) last: cells sized for the grains
+    find the same pairs as brute force, including large-large and large-small ones."""
+    pos, radius = packing(("poly", "periodic" if periodic_box else "cube"), periodic_box)
+    radius = radius.copy()
+    radius[-2:] = 6 * R
+    assert nb.large_tail(radius) == 2 and nb.large_tail(radius[:-2]) == 0
+    cfg = _config("cell", periodic_box, n_large=2, cell_size=2 * R + SKIN)
+    assert nb.cell_reach(radius, cfg) == pytest.approx(2 * float(radius[:-2].max()) + SKIN)
+    nbrs = _build(jnp.asarray(pos), jnp.asarray(radius), jnp.arange(N_PACK), cfg)
+    assert_same_pairs(nbrs, pos, radius, SKIN, periodic_box)
+    big = {(i, j) for i, j in listed_pairs(nbrs) if j >= N_PACK - 2}
+    assert len(big) > 20
+    # without n_large the same small cells miss the intruders' pairs
+    blind = _build(jnp.asarray(pos), jnp.asarray(radius), jnp.arange(N_PACK),
+                   _config("cell", periodic_box, cell_size=2 * R + SKIN))  # fmt: skip
+    assert len(listed_pairs(blind)) < len(listed_pairs(nbrs))
+
+
+def test_create_lists_an_intruder_directly():
+    grid = np.stack(np.meshgrid(*[np.arange(10)] * 2, np.arange(3), indexing="ij"), -1)
+    pos = np.vstack([0.003 * grid.reshape(-1, 3), [[0.015, 0.015, 0.03]]])
+    radius = np.append(np.full(300, 0.001), 0.01)
+    sim = jd.Simulation.create(pos, radius, density=2700.0, material=jd.Material(k_n=1e4), dt=1e-6)
+    cfg = sim.system.neighbors
+    assert cfg.n_large == 1
+    assert cfg.skin == pytest.approx(0.2 * 0.001)
+    assert cfg.cell_size < 0.01  # sized for the grains, not the intruder
+
+
 @pytest.mark.parametrize("backend", ["cell", JAXMD])
 def test_same_body_pairs_are_excluded(backend):
     pos, radius = packing(("mono", "cube"), None)
