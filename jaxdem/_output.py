@@ -33,9 +33,13 @@ class Output:
         attrs: extra metadata (JSON-serialisable) stored in every snapshot,
             e.g. the scenario's settings.
         resume: continue an existing folder (its files are kept).
+        fields: extra per-particle arrays for the ParaView frames (name ->
+            ``(N,)``), e.g. each particle's grain shape.
     """
 
-    def __init__(self, directory, *, overwrite=False, vtk=True, attrs=None, resume=False):
+    def __init__(
+        self, directory, *, overwrite=False, vtk=True, attrs=None, resume=False, fields=None
+    ):
         self.directory = Path(directory)
         if resume:
             if not self.directory.is_dir():
@@ -46,6 +50,7 @@ class Output:
             _io.prepare_output_dir(self.directory, overwrite=overwrite)
         self.vtk = vtk
         self.attrs = dict(attrs or {})
+        self.fields = {k: np.asarray(v) for k, v in (fields or {}).items()}
         self._frames = self._existing_frames() if resume else []
 
     def _existing_frames(self):
@@ -89,6 +94,7 @@ class Output:
                     "spin": np.asarray(st.spin),
                     "body": np.asarray(st.body),
                     "mass": np.asarray(st.mass),
+                    **self.fields,
                 },
             )
             self._frames = [f for f in self._frames if f[1] != name]

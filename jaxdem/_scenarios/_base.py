@@ -12,6 +12,7 @@ __all__ = ["Scenario", "get_scenario", "scenario_names"]
 
 _REGISTRY = {
     "box-fill": "jaxdem._scenarios.box_fill:BoxFill",
+    "brazil-nut": "jaxdem._scenarios.brazil_nut:BrazilNut",
     "collapse": "jaxdem._scenarios.collapse:Collapse",
     "spin-up": "jaxdem._scenarios.spin_up:SpinUp",
     "tidal": "jaxdem._scenarios.tidal:Tidal",
@@ -76,6 +77,10 @@ class Scenario(abc.ABC):
     def finished(self, track: list[dict], settings: dict) -> bool:
         """True when the experiment is over (for example the pile has disrupted)."""
         return False
+
+    def frame_fields(self, sim, settings: dict) -> dict:
+        """Extra per-particle fields of the ParaView frames (name -> ``(N,)`` array)."""
+        return {}
 
     def report(self, series: list[dict], settings: dict) -> dict:
         """The experiment's result, added to the summary, from its track (with checks)

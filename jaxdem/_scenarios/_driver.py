@@ -52,7 +52,10 @@ def run_scenario(
         save_every = stored["save_every"]
         # Settings and dtype are checked before the snapshot is read into JAX.
         sim, attrs = load_simulation(_io.latest_snapshot(directory))
-        writer = Output(directory, resume=True, vtk=vtk, attrs=attrs_of(name, settings, save_every))
+        writer = Output(
+            directory, resume=True, vtk=vtk, attrs=attrs_of(name, settings, save_every),
+            fields=scenario.frame_fields(sim, settings),
+        )  # fmt: skip
         checks = scenario.check_every(settings)
         track = _read_track(directory, int(sim.state.step_count)) if checks else []
         if checks:
@@ -76,8 +79,9 @@ def run_scenario(
             what = "steps between checks" if checks else "gravity kicks"
             raise InputError(f"--save-every ({save_every}) must be a multiple of {unit} ({what}).")
         writer = Output(
-            directory, overwrite=True, vtk=vtk, attrs=attrs_of(name, settings, save_every)
-        )
+            directory, overwrite=True, vtk=vtk, attrs=attrs_of(name, settings, save_every),
+            fields=scenario.frame_fields(sim, settings),
+        )  # fmt: skip
         writer.write(sim)
         track = [_entry(scenario, sim, settings)] if checks else []
         if checks:

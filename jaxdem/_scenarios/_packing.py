@@ -80,8 +80,11 @@ class Ball:
         return 1.1 ** (1.0 / 3.0) * radius
 
 
-def random_packing(shapes, region, fraction: float, seed: int = 0):
+def random_packing(shapes, region, fraction: float, seed: int = 0, fixed=None):
     """Place ``shapes`` in ``region`` (:class:`Column` or :class:`Ball`) without overlaps.
+
+    ``fixed``: ``(positions (k, 3), radii (k,))`` of spheres already in place
+    (an intruder), which the grains avoid; they are not returned.
 
     Returns:
         ``(positions (N, 3), radii (N,), body_ids (N,))``, bodies in the order given.
@@ -96,6 +99,17 @@ def random_packing(shapes, region, fraction: float, seed: int = 0):
     grid: dict[tuple, list[int]] = {}
     centres, radii, bodies = [], [], []
     gap = 1e-3 * r_max  # members start apart by at least this much
+    skip = 0
+    if fixed is not None:  # large spheres: entered in every cell they reach
+        for p, r in zip(np.asarray(fixed[0], float), np.asarray(fixed[1], float), strict=True):
+            lo = np.floor((p - r - r_max) / cell).astype(int)
+            hi = np.floor((p + r + r_max) / cell).astype(int)
+            for key in np.ndindex(*(hi - lo + 1)):
+                grid.setdefault(tuple(lo + np.asarray(key)), []).append(len(centres))
+            centres.append(p)
+            radii.append(float(r))
+            bodies.append(-1)
+            skip += 1
     for b, shape in enumerate(shapes):
         extent = shape.extent
         region.check(extent, shape.name)
@@ -114,7 +128,7 @@ def random_packing(shapes, region, fraction: float, seed: int = 0):
             centres.append(p)
             radii.append(float(r))
             bodies.append(b)
-    return np.array(centres), np.array(radii), np.array(bodies)
+    return np.array(centres[skip:]), np.array(radii[skip:]), np.array(bodies[skip:])
 
 
 def _overlaps(pts, rad, keys, grid, centres, radii, gap) -> bool:
