@@ -9,7 +9,13 @@ nbclient = pytest.importorskip("nbclient")
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 # Notebooks of a few minutes each run in the slow CI job (the default suite stays < 10 min).
-SLOW = {"shapes.ipynb", "ensembles.ipynb", "calibration.ipynb", "rubble_piles.ipynb"}
+SLOW = {
+    "shapes.ipynb",
+    "ensembles.ipynb",
+    "calibration.ipynb",
+    "rubble_piles.ipynb",
+    "brazil_nut.ipynb",
+}
 PARAMS = [
     pytest.param(p, marks=pytest.mark.slow, id=p.name)
     if p.name in SLOW
