@@ -54,6 +54,7 @@ R = 0.003
 RHO = 2700.0
 
 
+@pytest.mark.slow  # ~1 min on one core: 20 cycles of a compiled step
 def test_sphere_on_a_sideways_shaken_floor_moves_with_it():
     """Static friction holds a sphere on a floor shaken sideways at 0.3 g (mu_s = 0.5, no
     rolling resistance needed: the sphere is at rest on the floor, which carries it): over
@@ -82,6 +83,7 @@ def test_sphere_on_a_sideways_shaken_floor_moves_with_it():
     assert abs(slip[-1]) < 0.05 * amp
 
 
+@pytest.mark.slow  # ~40 s on one core: 96 checked chunks
 def test_shaken_column_keeps_every_grain_and_every_wall_contact():
     """Six spheres stacked in a narrow open box shaken at A w^2 / g = 3 for 6 cycles:
     no sphere leaves the box, the wall list never overflows, and every sphere that
