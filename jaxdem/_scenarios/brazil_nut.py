@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -38,8 +39,8 @@ DENSITY = 2700.0  # kg/m^3
 # normal and tangential restitution 0.55.
 GRAVEL = {"mu_s": 1.0, "mu_r": 1.0, "mu_t": 1.0, "beta": 1.0, "e_n": 0.55, "e_t": 0.55}
 CLOUD_FRACTION = 0.2  # solid fraction of the poured cloud
-SETTLE_FLOOR = 1e-4  # settled: kinetic energy below this times M g (grain diameter) ...
-SETTLE_DROP = 0.2  # ... or fallen less than this fraction over the last two chunks
+SETTLE_FLOOR = 1e-4  # settled: kinetic energy below this times M g (grain diameter), or
+# fallen less than SETTLED_DROP (the progenitors' rule, jaxdem._piles) over two chunks
 INTRUDERS = ("sphere", "dumbbell")
 _LYING = (np.array([1.0, 0, 0, 0]), np.array([0.5**0.5, 0, 0.5**0.5, 0]))  # as made, turned on y
 _BED_KEYS = ("n", "shape", "intruder", "intruder_radius", "box", "gravity", "seed")
@@ -227,8 +228,8 @@ class BrazilNut(Scenario):
         from .._checkpoint import load_simulation
         from ._driver import stored_run
 
-        stored = stored_run(_folder(settings["bed"]), self.name)["settings"]
-        snaps = _io.list_snapshots(_folder(settings["bed"]))
+        stored = stored_run(Path(settings["bed"]), self.name)["settings"]
+        snaps = _io.list_snapshots(Path(settings["bed"]))
         for key in _BED_KEYS:
             if key in stored:
                 settings[key] = stored[key]  # the bed's, whatever the defaults say
@@ -326,12 +327,6 @@ def intruder_height(shape, q) -> float:
     return float(np.max(shape.radii - pts[:, 2]))
 
 
-def _folder(path):
-    from pathlib import Path
-
-    return Path(path)
-
-
 def _fixed(sim):
     """The simulation's walls, standing still."""
     import jax.numpy as jnp
@@ -342,7 +337,9 @@ def _fixed(sim):
 
 def _settle(sim, fall: float, settings):
     """Run the poured bed until its kinetic energy is below ``SETTLE_FLOOR`` M g d or
-    has stopped falling (by ``SETTLE_DROP`` over two chunks of 0.05 s) after the fall."""
+    has stopped falling (by less than ``SETTLED_DROP`` over two chunks of 0.05 s)."""
+    from .._piles import SETTLED_DROP
+
     dt = float(sim.params.dt)
     chunk = max(int(round(0.05 / dt)), 1)
     first = max(int(math.ceil((fall + 0.1) / dt)), chunk)
@@ -350,7 +347,7 @@ def _settle(sim, fall: float, settings):
     mass = float(np.sum(np.asarray(sim.state.mass)))
     floor = SETTLE_FLOOR * mass * settings["gravity"] * 2.0 * GRAIN_RADIUS
     ke = [float(sim.state.kinetic_energy())]
-    while ke[-1] > floor and not (len(ke) >= 3 and ke[-1] >= (1.0 - SETTLE_DROP) * ke[-3]):
+    while ke[-1] > floor and not (len(ke) >= 3 and ke[-1] >= (1.0 - SETTLED_DROP) * ke[-3]):
         if float(sim.state.time) >= settings["settle_max"]:
             raise InputError(
                 f"the poured bed has not settled after {settings['settle_max']} s (kinetic "
