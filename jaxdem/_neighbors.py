@@ -189,7 +189,7 @@ def _compact(cand, mask, n, capacity):
     return idx.reshape(capacity, n), jnp.max(count, initial=0)
 
 
-def large_tail(radius, skin: float = 0.0, most: int = 64) -> int:
+def large_tail(radius, most: int = 64) -> int:
     """How many of the last particles are *large*: each more than twice the radius of
     every particle before them (at most ``most``; 0 if none). Their pairs are found
     directly, not through cells (:class:`NeighborConfig` ``n_large``)."""
