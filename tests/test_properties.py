@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 import jaxdem as jd
@@ -35,12 +35,18 @@ SETTINGS = settings(
 )  # fmt: skip
 MODELS = [ContactModel(friction=f, rolling=True, twisting=True) for f in ("cundall", "reset")]
 
-finite = functools.partial(st.floats, allow_nan=False, allow_infinity=False)
-# components below 1e-30 are zero: products of two such leave the float64 range (the
-# law's caps then compare underflowed values), and no contact geometry has them
-vector = st.tuples(finite(-1, 1), finite(-1, 1), finite(-1, 1)).map(
-    lambda v: tuple(0.0 if abs(c) < 1e-30 else c for c in v)
-)
+
+def finite(lo, hi):
+    """Finite floats in [lo, hi]; magnitudes below 1e-30 become zero.
+
+    No contact has an overlap or a velocity of 1e-168 m, and squares of such numbers
+    leave the float64 range, so the caps below would compare underflowed norms.
+    """
+    floats = st.floats(lo, hi, allow_nan=False, allow_infinity=False)
+    return floats.map(lambda x: 0.0 if abs(x) < 1e-30 else x)
+
+
+vector = st.tuples(finite(-1, 1), finite(-1, 1), finite(-1, 1))
 unit = vector.filter(lambda v: np.linalg.norm(v) > 0.1).map(
     lambda v: np.asarray(v) / np.linalg.norm(v)
 )
@@ -62,6 +68,12 @@ def _v3(a):
     return V3(*(jnp.asarray(a[..., k]) for k in range(3)))
 
 
+def _norm(v):
+    """|v| without underflow: numpy squares the components, and (1e-162)^2 is zero."""
+    scale = np.max(np.abs(v))
+    return 0.0 if scale == 0 else scale * np.linalg.norm(v / scale)
+
+
 @functools.partial(jax.jit, static_argnums=0)
 def _law(model, mat, dt, geom, hist):
     return contact_law(model, mat, dt, geom, hist)
@@ -71,6 +83,12 @@ def _law(model, mat, dt, geom, hist):
     mat=material, n_hat=unit, overlap=finite(-1e-4, 1e-3), u=vector, w_rel=vector,
     w_mean=vector, slip=vector, roll=vector, twist=finite(-1, 1), r_eff=finite(1e-3, 1e-1),
     mass=finite(1e-4, 1.0), history_scale=finite(0.0, 1e-3), model=st.sampled_from(MODELS),
+)  # fmt: skip
+@example(  # found by hypothesis 6.155: |F_N| ~ 1e-162, whose square numpy underflows
+    mat=dict(k_n=589825.0, e_n=1.0, e_t=1.0, mu_s=0.75, mu_r=0.0, mu_t=0.0, beta=1.0,
+    kt_ratio=1.0), n_hat=np.array([0.0, 0.0, 1.0]), overlap=3.552981341364645e-168,
+    u=(0.0, 1.0, 0.0), w_rel=(0.0,) * 3, w_mean=(0.0,) * 3, slip=(0.0,) * 3, roll=(0.0,) * 3,
+    twist=0.0, r_eff=0.0625, mass=1.0, history_scale=0.0, model=MODELS[0],
 )  # fmt: skip
 @SETTINGS
 def test_law_respects_its_caps(
@@ -92,16 +110,16 @@ def test_law_respects_its_caps(
     force, f_t, moment, _ = _law(model, m, dt, geom, hist)
     force, f_t, moment = (np.array([c for c in (v.x, v.y, v.z)]) for v in (force, f_t, moment))
     f_n = force - f_t
-    fn_abs = np.linalg.norm(f_n)
+    fn_abs = _norm(f_n)
     tol = 1e-9 * max(fn_abs, 1e-300) + 1e-300
-    assert np.linalg.norm(f_t) <= mat["mu_s"] * fn_abs + tol
+    assert _norm(f_t) <= mat["mu_s"] * fn_abs + tol
     # f_t in the tangent plane, to round-off of the whole force (u_t = u - (u.n) n
     # keeps a normal residue of order eps |u|)
-    assert abs(np.dot(f_t, n_hat)) <= 1e-12 * (np.linalg.norm(force) + tol)
+    assert abs(np.dot(f_t, n_hat)) <= 1e-12 * (_norm(force) + tol)
     br = mat["beta"] * r_eff
     m_twist = np.dot(moment, n_hat)
     m_roll = moment - m_twist * n_hat
-    assert np.linalg.norm(m_roll) <= mat["mu_r"] * br * fn_abs + tol * br
+    assert _norm(m_roll) <= mat["mu_r"] * br * fn_abs + tol * br
     assert abs(m_twist) <= mat["mu_t"] * br * mat["mu_s"] * fn_abs + tol * br
     if overlap < -abs(np.dot(np.asarray(u) * 10, n_hat)) * dt:  # apart, beyond the onset zone
         assert np.all(force == 0) and np.all(moment == 0)
