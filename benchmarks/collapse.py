@@ -6,9 +6,10 @@ default) at a solid fraction where contacts are already at work, and times
 the step as ``Simulation.run`` executes it: contacts every step, direct
 self-gravity every ``k`` steps as an impulse (``Gravity.auto``). Reports
 ``ms_per_step`` (field kicks amortised) and the split of the step into
-gravity, contacts, aggregate operations and integration. The seed reports
-640 ms per step on one CPU core after its optimisation (6.4e3 s for 1e4
-steps); the goal here is a tenth of that on 2 cores.
+gravity, contacts, aggregate operations and integration. pkdgrav's run of
+the same collapse (Marohnic et al. 2023, Sect. 3.3 and Fig. 4) took 640 ms
+per step on one CPU core after its optimisation (6.4e3 s for 1e4 steps); the
+goal here is a tenth of that on 2 cores.
 
     python benchmarks/collapse.py [--quick] [--n 20000] [--shape mixed] [--every K]
 """

@@ -18,7 +18,9 @@ batched predicate and turn into a select, which fuses again: the batching
 rule (``jax.custom_batching.custom_vmap``) reads the predicate from the
 whole batch instead, so ensembles keep the boundary. Derivatives pass
 straight through (``jax.custom_jvp``: the tangent of the identity is the
-identity), in forward and reverse mode.
+identity), in forward and reverse mode. Values of fewer than
+:data:`MIN_ELEMENTS` elements (single-particle set-ups) are passed through
+without a boundary: there the conditional costs more than it saves.
 """
 
 from __future__ import annotations
@@ -40,7 +42,18 @@ def _always_true(tree):
     return (leaf.astype(jnp.int32) | 1) != 0
 
 
+# Below this many elements in the largest value a stage costs more than the
+# recomputation it saves: a conditional costs ~2 us to dispatch, and the step has
+# nine. Measured with ``Simulation.run`` on the settled spheres of a small box
+# (2026-12-18, us per step, staged / not staged): 1 sphere (pair capacity 64)
+# 105 / 34; 30 spheres (capacity 104) 90 / 112; 100 (300) 173 / 263; 300 (900)
+# 370 / 465. Decided from static shapes, so it costs nothing at run time.
+MIN_ELEMENTS = 100
+
+
 def _cond(tree):
+    if max(jnp.size(x) for x in jax.tree.leaves(tree)) < MIN_ELEMENTS:
+        return tree  # too small to be worth a boundary
     zeros = lambda t: jax.tree.map(jnp.zeros_like, t)  # noqa: E731 (never taken)
     return lax.cond(_always_true(tree), lambda t: t, zeros, tree)
 

@@ -36,9 +36,9 @@ particle has moved more than ``delta`` from where it was at the build;
 exceeded.
 
 Accuracy knobs: ``theta`` (opening angle; smaller is more accurate and slower)
-and ``order`` (multipole order 2-4 of the cells); see docs/gravity_fast.md for
-error vs time. ``leaf_size``, ``source_leaf``, ``near_chunk``, ``far_chunk`` and
-``batch`` change mostly speed.
+and ``order`` (multipole order 2-4 of the cells); docs/gravity.md, "The accuracy
+knob", measures error against time. ``leaf_size``, ``source_leaf``,
+``near_chunk``, ``far_chunk`` and ``batch`` change mostly speed.
 
 Transformations: :func:`evaluate` (and :func:`fast_accelerations` with a
 ``plan``) work under ``jit``, ``vmap`` and ``grad`` (plain reverse-mode

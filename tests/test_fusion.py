@@ -4,7 +4,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdem._fusion import stage
+from jaxdem._fusion import MIN_ELEMENTS, stage
+
+N = MIN_ELEMENTS + 1  # the smallest size that gets a boundary
 
 
 def _law(x, y):
@@ -13,8 +15,8 @@ def _law(x, y):
 
 
 def test_stage_is_the_identity_under_jit_grad_jvp_vmap(dtype):
-    x = jnp.linspace(-1.0, 1.0, 7, dtype=dtype)
-    tree = {"a": x, "b": (x * 2, jnp.arange(7))}
+    x = jnp.linspace(-1.0, 1.0, N, dtype=dtype)
+    tree = {"a": x, "b": (x * 2, jnp.arange(N))}
     out = jax.jit(stage)(tree)
     for got, want in zip(jax.tree.leaves(out), jax.tree.leaves(tree), strict=True):
         np.testing.assert_array_equal(got, want)
@@ -41,13 +43,27 @@ def test_stage_keeps_a_shared_producer_out_of_its_consumers():
     assert text.count(" sine(") == 1, text
 
 
+def test_small_values_pass_without_a_boundary():
+    """Below MIN_ELEMENTS the conditional would cost more than the fusion it prevents."""
+    small = jnp.ones(MIN_ELEMENTS - 1)
+    text = jax.jit(_law).lower(small, small).compile().as_text()
+    assert "conditional" not in text, text
+    np.testing.assert_array_equal(jax.jit(stage)(small), small)
+    text = jax.jit(_law).lower(jnp.ones(N), jnp.ones(N)).compile().as_text()
+    assert "conditional" in text, text
+    # an ensemble of small members is one large value: it keeps the boundary
+    batched = jnp.ones((2, MIN_ELEMENTS - 1))
+    text = jax.jit(jax.vmap(_law)).lower(batched, batched).compile().as_text()
+    assert "conditional" in text, text
+
+
 def test_stage_composes_with_vmap_and_both_derivative_modes():
     def f(v, staged=True):
         a = jnp.sin(v) * v
         a = stage(a) if staged else a
         return jnp.sum(jnp.stack([a * 2.0, a * a, jnp.exp(a)]) ** 2)
 
-    v = jnp.linspace(-1.0, 1.0, 5)
+    v = jnp.linspace(-1.0, 1.0, N)
     batch = jnp.stack([v, 2.0 * v, -v])
     plain = lambda w: f(w, staged=False)  # noqa: E731
     for transform in (
