@@ -95,10 +95,17 @@ _EXPORTS = {
     "OutputError": "_errors",
 }
 
-__all__ = sorted(_EXPORTS)
+# public submodules, imported on first use like the names above
+_SUBMODULES = ("shapes",)
+
+__all__ = sorted([*_EXPORTS, *_SUBMODULES])
 
 
 def __getattr__(name: str):
+    if name in _SUBMODULES:
+        value = importlib.import_module(f".{name}", __name__)
+        globals()[name] = value
+        return value
     try:
         module = _EXPORTS[name]
     except KeyError:
@@ -113,6 +120,7 @@ def __dir__():
 
 
 if TYPE_CHECKING:  # for type checkers and IDEs
+    from . import shapes
     from ._bulk import BulkShape, bulk_shape
     from ._calibrate import Calibration, Interval, Positive, Unbounded, calibrate
     from ._cases import Case, rebound_case, runout_case

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import _shapes
+from . import shapes as _shapes
 from ._calibrate import calibrate, finite_difference_model
 from ._ensemble import _CAPACITIES, Ensemble, set_param
 from ._errors import InputError

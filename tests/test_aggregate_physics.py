@@ -30,7 +30,7 @@ from conftest import zero_crossing
 
 import jaxdem as jd
 from jaxdem import _integrate
-from jaxdem import _shapes as shapes
+from jaxdem import shapes as shapes
 from jaxdem._bodies import bodies_from_members, body_sums
 from jaxdem._rigid import quat_rotate
 

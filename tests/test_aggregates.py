@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
-from jaxdem import _shapes as shapes
+from jaxdem import shapes as shapes
 
 R, RHO = 0.0025, 2700.0
 

@@ -24,3 +24,18 @@ def test_public_name_is_mentioned_in_the_docs(name):
 def test_unknown_name_is_an_attribute_error():
     with pytest.raises(AttributeError, match="no attribute"):
         jd.does_not_exist  # noqa: B018
+
+
+def test_shapes_are_a_public_submodule_that_needs_no_jax():
+    """``jd.shapes`` is ``jaxdem.shapes`` (NumPy only): docs/api.md's example runs."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, jaxdem as jd; from jaxdem import shapes; assert shapes is jd.shapes; "
+        "x = jd.shapes.tetrahedron(0.005).place([0, 0, 0.1], [1, 0, 0, 0]); "
+        "assert x.shape == (4, 3); print('jax' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False", out
+    assert "jd.shapes.tetrahedron(0.005).place([0, 0, 0.1], [1, 0, 0, 0])" in DOCS

@@ -13,7 +13,7 @@ from conftest import rollout
 import jaxdem as jd
 from jaxdem._bodies import contact_inertia, mass_properties
 from jaxdem._checks import critical_omega_dt
-from jaxdem._shapes import SHAPES
+from jaxdem.shapes import SHAPES
 
 S, RHO, K_N = 0.01, 2700.0, 2.827e5
 MASS = 4.0 / 3.0 * math.pi * RHO * S**3

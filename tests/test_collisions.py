@@ -175,7 +175,8 @@ def test_head_on_restitution_error_order_in_dt(dtype, onset, order):
 
 @pytest.mark.parametrize(
     "e_n,steps_per_tau,bounces,tol",
-    [(0.8, 100.37, 3, 1e-2), (0.5, 200.37, 2, 2e-2)],
+    # e_n = 0.5 runs in the slow job, here and stiffer below
+    [(0.8, 100.37, 3, 1e-2), pytest.param(0.5, 200.37, 2, 2e-2, marks=pytest.mark.slow)],
     ids=["e0.8", "e0.5"],
 )
 def test_bounce_heights_on_a_plane(dtype, e_n, steps_per_tau, bounces, tol):

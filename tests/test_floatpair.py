@@ -112,7 +112,16 @@ def _column(dtype, offset):
     )  # fmt: skip
 
 
-@pytest.mark.parametrize("offset", [(0.0, 0.0, 0.0), (0.1, 0.1, 0.1), (3.0, -2.0, 5.0)])
+# the column far from the origin is the hard case (coarsest float32 grid); the two
+# near it run in the slow job
+@pytest.mark.parametrize(
+    "offset",
+    [
+        pytest.param((0.0, 0.0, 0.0), marks=pytest.mark.slow),
+        pytest.param((0.1, 0.1, 0.1), marks=pytest.mark.slow),
+        (3.0, -2.0, 5.0),
+    ],
+)
 def test_resting_column_keeps_every_contact_in_float32(offset):
     """All 7 pair contacts and the floor contact stay closed over 2000 steps, and the
     contact forces equal float64's to float32 round-off of the overlap (relative

@@ -36,6 +36,7 @@ def _has_jaxmd():
 JAXMD = pytest.param(
     "jaxmd", marks=pytest.mark.skipif(not _has_jaxmd(), reason="jax-md not installed")
 )
+JAXMD_SLOW = pytest.param("jaxmd", marks=[pytest.mark.slow, *JAXMD.marks])
 
 
 # -- reference ---------------------------------------------------------------
@@ -362,7 +363,7 @@ def _free_space_sim(backend, offset_pair, offset_all):
     )
 
 
-@pytest.mark.parametrize("backend", ["cell", JAXMD])
+@pytest.mark.parametrize("backend", ["cell", JAXMD_SLOW])
 @pytest.mark.parametrize(
     "offset_pair,offset_all",
     [((100.0, 0.0, 0.0), (0.0, 0.0, 0.0)), ((0.0, 0.5, 0.0), (-80.0, 35.0, 120.0))],
@@ -381,9 +382,6 @@ def test_collision_far_outside_initial_region(backend, offset_pair, offset_all):
     assert abs(v[-2, 0] + v[-1, 0]) < 1e-6 * HEAD_ON_SPEED  # momentum
     assert np.all(v[:8] == 0), "the resting cluster was disturbed"
     assert not bool(sim.state.nbrs.overflow)
-
-
-JAXMD_SLOW = pytest.param("jaxmd", marks=[pytest.mark.slow, *JAXMD.marks])
 
 
 @pytest.mark.parametrize("backend", ["cell", JAXMD_SLOW])

@@ -10,6 +10,7 @@ nbclient = pytest.importorskip("nbclient")
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 # Notebooks of a few minutes each run in the slow CI job (the default suite stays < 10 min).
 SLOW = {
+    "quickstart.ipynb",  # 1 min; the README test runs the quick-start command itself
     "shapes.ipynb",
     "ensembles.ipynb",
     "calibration.ipynb",

@@ -39,7 +39,10 @@ def _pairwise(state):
     return np.linalg.norm(p[:, None] - p[None], axis=-1)
 
 
-@pytest.mark.parametrize("aggregates", [False, True], ids=["spheres", "dumbbells"])
+# spheres run in the slow job: the dumbbells' pile is the general case (body sums)
+@pytest.mark.parametrize(
+    "aggregates", [pytest.param(False, marks=pytest.mark.slow), True], ids=["spheres", "dumbbells"]
+)
 def test_pile_at_rest_has_no_momentum_and_no_spin(dtype, aggregates):
     """Centre of mass at the origin, momentum and angular momentum zero (to
     round-off of the cloud's own), clock zero; the shape is unchanged."""

@@ -82,7 +82,8 @@ def test_cli_reports_bad_input_clearly(tmp_path):
     assert str(out) in res.stderr and "--overwrite" in res.stderr
 
 
-@pytest.mark.parametrize("shape", ["dumbbell", "mixed"])
+# the mix holds dumbbells too; the pure-dumbbell fill runs in the slow job
+@pytest.mark.parametrize("shape", [pytest.param("dumbbell", marks=pytest.mark.slow), "mixed"])
 def test_box_fill_with_aggregates(tmp_path, shape):
     summary = run_scenario(
         "box-fill", tmp_path / shape, n=120, shape=shape, steps=300, progress=False, save_every=150
@@ -95,7 +96,7 @@ def test_box_fill_with_aggregates(tmp_path, shape):
 
 
 def test_aggregate_cloud_has_no_overlaps_and_fits_the_box():
-    from jaxdem import _shapes
+    from jaxdem import shapes as _shapes
     from jaxdem._scenarios.box_fill import BoxFill, cloud, grain_counts
 
     assert grain_counts("mixed", 6400) == {

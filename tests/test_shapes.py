@@ -1,9 +1,9 @@
-"""Aggregate shape library (jaxdem._shapes): closed-form inertia, frames, packing."""
+"""Aggregate shape library (jaxdem.shapes): closed-form inertia, frames, packing."""
 
 import numpy as np
 import pytest
 
-from jaxdem import _shapes as S
+from jaxdem import shapes as S
 
 M, R = 1.0, 1.0  # per-member mass and radius for closed forms
 ISO = 0.4 * M * R**2  # 2/5 m r^2

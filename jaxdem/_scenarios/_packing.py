@@ -1,6 +1,6 @@
 """Loose random initial packings of rigid grains (random sequential addition).
 
-Each grain (a :class:`jaxdem._shapes.Shape`, in the order given) gets a
+Each grain (a :class:`jaxdem.shapes.Shape`, in the order given) gets a
 uniformly random orientation and a uniformly random centre inside a region
 sized to hold all grains at a target solid fraction; a grain whose members
 would overlap an already placed member (or leave the region) is redrawn, and
@@ -89,7 +89,7 @@ def random_packing(shapes, region, fraction: float, seed: int = 0, fixed=None):
     Returns:
         ``(positions (N, 3), radii (N,), body_ids (N,))``, bodies in the order given.
     """
-    from .. import _shapes
+    from .. import shapes as _shapes
 
     rng = np.random.default_rng(seed)
     r_max = max(float(s.radii.max()) for s in shapes)
@@ -144,7 +144,7 @@ def _overlaps(pts, rad, keys, grid, centres, radii, gap) -> bool:
 
 def grain_counts(shape: str, n: int, mixed: tuple[str, ...]) -> dict[str, int]:
     """Grains of each shape with (about) ``n`` member spheres in all (``mixed``: equal shares)."""
-    from .. import _shapes
+    from .. import shapes as _shapes
 
     names = mixed if shape == "mixed" else (shape,)
     share = n // len(names)
@@ -160,7 +160,7 @@ def grain_counts(shape: str, n: int, mixed: tuple[str, ...]) -> dict[str, int]:
 
 def grains(shape: str, n: int, radius: float, mixed: tuple[str, ...], seed: int):
     """The shapes (scaled to member ``radius``) of a ``shape`` run with ``n`` members, shuffled."""
-    from .. import _shapes
+    from .. import shapes as _shapes
 
     counts = grain_counts(shape, n, mixed)
     out = [_shapes.get_shape(k, radius=radius) for k, c in counts.items() for _ in range(c)]

@@ -196,6 +196,6 @@ def _title(settings) -> str:
 
 
 def _n_spheres(name: str) -> int:
-    from .. import _shapes
+    from .. import shapes as _shapes
 
     return _shapes.get_shape(name).n_spheres

@@ -85,7 +85,7 @@ def rise_time(heights, *, min_rise: float, leave: float = 0.05, reach: float = 0
 
 
 def _intruder_shape(kind: str, radius: float):
-    from .. import _shapes
+    from .. import shapes as _shapes
 
     if kind == "sphere":
         return _shapes.sphere(radius)

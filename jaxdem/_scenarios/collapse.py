@@ -111,7 +111,7 @@ class Collapse(Scenario):
         import jaxdem as jd
 
         from .._demparams import suggest_parameters
-        from .._shapes import sphere
+        from ..shapes import sphere
 
         self.validate(settings)
         n, shape = settings["n"], settings.get("shape", "sphere")
