@@ -87,7 +87,7 @@ def main():
     import jax
 
     jax.config.update("jax_enable_x64", args.dtype == "float64")
-    from jaxdem._scenarios._experiments import experiment_ensemble, progenitors
+    from jaxdem import experiment_ensemble, progenitors
 
     n = args.n or (40 if args.quick else 300)
     m = args.realizations or (2 if args.quick else 4)

@@ -66,6 +66,11 @@ _EXPORTS = {
     "flyby": "_piles",
     "is_settled": "_piles",
     "make_progenitor": "_scenarios.collapse",
+    "progenitors": "_scenarios._experiments",
+    "experiment_ensemble": "_scenarios._experiments",
+    # the Brazil nut
+    "rise_time": "_scenarios.brazil_nut",
+    "cycle_averages": "_scenarios.brazil_nut",
     "read_track": "_scenarios._driver",
     # gravity
     "Gravity": "_gravity",
@@ -83,6 +88,7 @@ _EXPORTS = {
     "resume": "_output",
     "save_simulation": "_checkpoint",
     "load_simulation": "_checkpoint",
+    "list_snapshots": "_io",
     "run_scenario": "_scenarios._driver",
     # errors
     "JaxdemWarning": "_errors",
@@ -151,12 +157,15 @@ if TYPE_CHECKING:  # for type checkers and IDEs
         gravity_potential_energy,
     )
     from ._integrate import impulse_step, step
+    from ._io import list_snapshots
     from ._material import Material, contact_duration, damping_coefficient
     from ._neighbors import NeighborConfig, NeighborList
     from ._output import Output, resume
     from ._piles import flyby, is_settled, load_pile, pile_at_rest, with_encounter, with_spin_up
     from ._runner import advance, run, trajectory
     from ._scenarios._driver import read_track, run_scenario
+    from ._scenarios._experiments import experiment_ensemble, progenitors
+    from ._scenarios.brazil_nut import cycle_averages, rise_time
     from ._scenarios.collapse import make_progenitor
     from ._simulation import Simulation, make_state
     from ._state import State
