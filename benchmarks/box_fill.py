@@ -41,11 +41,7 @@ SHAPES = {"spheres": ("a_spheres", 1), "dumbbells": ("b_dumbbells", 2),
           "tetrahedra": ("d_tetra", 4), "cubes": ("c_cubes", 8)}  # fmt: skip
 
 
-def build_sim(
-    case: str, dtype, spheres_per_body: int = 1, naive: bool = False, rotation: str = "splitting"
-):
-    import dataclasses
-
+def build_sim(case: str, dtype, spheres_per_body: int = 1, rotation: str = "splitting"):
     import numpy as np
 
     import jaxdem as jd
@@ -68,9 +64,16 @@ def build_sim(
         rotation=rotation,
         dtype=dtype,
     )
-    if naive:
-        sim = dataclasses.replace(sim, system=dataclasses.replace(sim.system, naive_reduction=True))
     return sim
+
+
+def reduction(naive: bool):
+    """The context the body sums are traced in: segment sums, or the naive member search."""
+    import contextlib
+
+    from jaxdem._bodies import naive_member_search
+
+    return naive_member_search() if naive else contextlib.nullcontext()
 
 
 def aggregate_ms(sim, repeats: int, dt: float = DT) -> float:
@@ -93,7 +96,7 @@ def aggregate_ms(sim, repeats: int, dt: float = DT) -> float:
             q, w = rotate_bodies(bb.quat, bb.w_body, torque, bb.inertia, dt, sy.rotation)
             pos, vel, spin, arm = member_motion(bb, st.body, bb.com, bb.vel, q, bb.spin())
             pos = pos[0] if isinstance(pos, tuple) else pos  # float pair (pos, pos_lo)
-            f, t = body_sums(pos, spin, arm, st.body, bb.count, sy.naive_reduction)
+            f, t = body_sums(pos, spin, arm, st.body, bb.count)
             # every result feeds the next iteration, so nothing is dead or hoisted
             bb = dataclasses.replace(
                 bb, com=bb.com + 1e-12 * f, quat=q, w_body=w + 1e-12 * t, vel=bb.vel + 1e-12 * f
@@ -223,7 +226,8 @@ def main():
     steps = args.steps or (200 if args.quick else 2000)
     repeats = 3 if args.quick else args.repeats
     case, per_body = SHAPES[args.shape]
-    sim = build_sim(case, dtype, per_body, naive=args.reduction == "naive", rotation=args.rotation)
+    sim = build_sim(case, dtype, per_body, rotation=args.rotation)
+    naive = args.reduction == "naive"
     record = {
         "bench": "box_fill",
         "case": args.shape,
@@ -233,10 +237,12 @@ def main():
         "rotation": args.rotation if per_body > 1 else None,
         "device": device_kind(),
     }
-    record.update(measure(sim, steps, args.warm, repeats))
+    with reduction(naive):
+        record.update(measure(sim, steps, args.warm, repeats))
     if per_body > 1:
         record["n_bodies"] = sim.state.bodies.count
-        ms_agg = aggregate_ms(sim, repeats)
+        with reduction(naive):
+            ms_agg = aggregate_ms(sim, repeats)
         record["aggregate_ms_per_step"] = round(ms_agg, 4)
         record["aggregate_fraction"] = round(ms_agg / record["ms_per_step"], 4)
         spheres = measure(build_sim("a_spheres", dtype), steps, args.warm, repeats)
@@ -244,15 +250,10 @@ def main():
         record["ratio_to_spheres"] = round(
             record["us_per_particle_step"] / spheres["us_per_particle_step"], 3
         )
-        other_naive = args.reduction != "naive"
-        alt = measure(
-            build_sim(case, dtype, per_body, naive=other_naive, rotation=args.rotation),
-            max(steps // 4, 50),
-            50,
-            1,
-        )
-        naive_ms = alt["ms_per_step"] if other_naive else record["ms_per_step"]
-        seg_ms = record["ms_per_step"] if other_naive else alt["ms_per_step"]
+        with reduction(not naive):
+            alt = measure(sim, max(steps // 4, 50), 50, 1)
+        naive_ms = record["ms_per_step"] if naive else alt["ms_per_step"]
+        seg_ms = alt["ms_per_step"] if naive else record["ms_per_step"]
         record["naive_over_segment"] = round(naive_ms / seg_ms, 3)
     if args.vs_liggghts:
         peer = liggghts_or_absent(case, steps=max(steps, 1000), warm=args.warm)

@@ -19,6 +19,8 @@ spin unchanged, so it moves exactly like a free sphere.
 
 from __future__ import annotations
 
+import contextlib
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -206,15 +208,36 @@ def member_motion(bodies: Bodies, body: Array, com, vel, quat, spin_space, com_l
     return pos, vel[body] + jnp.cross(w, arm), w, arm
 
 
-def body_sums(force: Array, torque: Array, arm: Array, body: Array, n_bodies: int, naive=False):
+# Benchmark hook, not a model option: inside ``naive_member_search()`` the body
+# sums find each body's members by a scan over all particles, O(N x B) per step
+# like pkdgrav's original routines (Marohnic et al. 2023, Sect. 3.1), so that
+# benchmarks/box_fill.py --reduction naive can time the difference. Read at trace
+# time; JAX's caches are cleared on entry and exit, so no program compiled under
+# one setting is reused under the other.
+_NAIVE_MEMBER_SEARCH = False
+
+
+@contextlib.contextmanager
+def naive_member_search():
+    """Trace the body sums as the O(N x B) member search (benchmarks only)."""
+    global _NAIVE_MEMBER_SEARCH
+    jax.clear_caches()
+    _NAIVE_MEMBER_SEARCH = True
+    try:
+        yield
+    finally:
+        _NAIVE_MEMBER_SEARCH = False
+        jax.clear_caches()
+
+
+def body_sums(force: Array, torque: Array, arm: Array, body: Array, n_bodies: int):
     """Net force and torque about the COM of every body (Marohnic et al. 2023, Eqs. 4-9).
 
-    Segment sums over body ids. ``naive=True`` instead finds the members of
-    each body by scanning all particles, O(N x B) per step like pkdgrav's
-    original routines: it exists only for the efficiency benchmark.
+    Segment sums over body ids (``naive_member_search`` swaps in the scan the
+    efficiency benchmark compares against).
     """
     per_particle = jnp.concatenate([force, jnp.cross(arm, force) + torque], axis=1)
-    if naive:
+    if _NAIVE_MEMBER_SEARCH:
 
         def one(b):
             return jnp.sum(jnp.where((body == b)[:, None], per_particle, 0.0), axis=0)

@@ -185,7 +185,7 @@ def body_forces(state: State, params: Params, system: System, vel, spin, time, a
     external = external_acceleration(state, params, system)
     force = force + state.mass[:, None] * (external if field is None else external + field)
     with jax.named_scope("body_sums"):
-        f, t = body_sums(force, torque, arm, state.body, state.bodies.count, system.naive_reduction)
+        f, t = body_sums(force, torque, arm, state.body, state.bodies.count)
     return f, t, contacts, diag
 
 

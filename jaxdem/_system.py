@@ -37,8 +37,6 @@ class System(eqx.Module):
         neighbors: :class:`NeighborConfig` (capacity, skin, backend, box).
         model: :class:`ContactModel` (friction rule, rolling, twisting).
         rotation: :class:`jaxdem._rigid.RotationSolver` for rigid aggregates.
-        naive_reduction: benchmark only: find each body's members by a scan
-            over all particles (O(N x B)) instead of segment sums.
         gravity: :class:`jaxdem.Gravity` (self-gravity, point masses, how
             often the field is evaluated), or ``None``: uniform gravity only.
         spin_up: apply ``Params.spin_up`` every step (:mod:`jaxdem._spinup`).
@@ -54,7 +52,6 @@ class System(eqx.Module):
     neighbors: NeighborConfig
     model: ContactModel = ContactModel()
     rotation: RotationSolver = RotationSolver()
-    naive_reduction: bool = eqx.field(default=False, static=True)
     gravity: Gravity | None = None
     spin_up: bool = eqx.field(default=False, static=True)
     tidal: bool = eqx.field(default=False, static=True)

@@ -29,8 +29,7 @@ import pytest
 from conftest import zero_crossing
 
 import jaxdem as jd
-from jaxdem import _integrate
-from jaxdem import shapes as shapes
+from jaxdem import _integrate, shapes
 from jaxdem._bodies import bodies_from_members, body_sums
 from jaxdem._rigid import quat_rotate
 

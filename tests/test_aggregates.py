@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
-from jaxdem import shapes as shapes
+from jaxdem import shapes
 
 R, RHO = 0.0025, 2700.0
 
@@ -140,14 +140,19 @@ def test_mixed_spheres_and_aggregates_run_under_jit_and_vmap():
 
 
 def test_naive_and_segment_reductions_agree(x64):
+    """The benchmark's member search (an internal hook, not in System) gives the same run."""
+    from jaxdem._bodies import naive_member_search
+
     sim = _two_dumbbells()
-    naive = sim.__class__(
-        sim.state, sim.params, sim.system.__class__(
-            sim.system.neighbors, sim.system.model, sim.system.rotation, naive_reduction=True
-        ),
-    )  # fmt: skip
     a = sim.run(4000, progress=False)
-    b = naive.run(4000, progress=False)
+
+    def hlo():
+        return jax.jit(jd.step, static_argnums=2).lower(sim.state, sim.params, sim.system).as_text()
+
+    with naive_member_search():
+        b = sim.run(4000, progress=False)
+        naive_text = hlo()
+    assert naive_text != hlo()  # the hook changed the traced step, and is undone
     np.testing.assert_allclose(np.asarray(a.state.pos), np.asarray(b.state.pos), rtol=0, atol=1e-15)
     np.testing.assert_allclose(
         np.asarray(a.state.bodies.w_body), np.asarray(b.state.bodies.w_body), rtol=1e-12, atol=1e-12

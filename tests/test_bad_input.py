@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
-from jaxdem import shapes as shapes
+from jaxdem import shapes
 from jaxdem._cli import main as cli_main
 from jaxdem._scenarios._driver import run_scenario
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
-from jaxdem import shapes as shapes
+from jaxdem import shapes
 from jaxdem._gravity import gravity_accelerations, gravity_potential_energy
 from jaxdem._integrate import _impulse
 
