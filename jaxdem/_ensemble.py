@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._capacity import grow, resize_state
 from ._errors import InputError, OverlapError, OverlapWarning, SimulationError
 from ._runner import (
     OVERLAP_FATAL,
@@ -38,7 +39,7 @@ from ._runner import (
     _unit_segment,
     checked,
 )
-from ._simulation import Simulation, grow, resize_state
+from ._simulation import Simulation
 from ._state import State
 from ._system import Params, System, resolved
 

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ._constants import G_SI
 from ._errors import InputError
 
 __all__ = [
@@ -41,7 +42,6 @@ __all__ = [
     "METHODS",
 ]
 
-G_SI = 6.674e-11  # m^3 kg^-1 s^-2
 METHODS = ("direct", "fast")
 STEP_METHODS = ("direct", "fast")  # what the time step evaluates (see Gravity)
 DEFAULT_BLOCK = 256

@@ -58,8 +58,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ._constants import G_SI
 from ._errors import InputError
-from ._gravity import G_SI
 
 __all__ = [
     "FastPlan",

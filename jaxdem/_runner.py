@@ -9,17 +9,21 @@ import dataclasses
 import functools
 import warnings
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._capacity import grow, resize_state
 from ._errors import InputError, NonFiniteError, OverlapError, OverlapWarning
 from ._faults import describe_nonfinite, first_nonfinite_step
 from ._integrate import impulse_step
-from ._simulation import Simulation, grow, resize_state
 from ._system import resolved
+
+if TYPE_CHECKING:
+    from ._simulation import Simulation
 
 __all__ = ["run", "advance", "trajectory"]
 
