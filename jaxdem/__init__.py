@@ -128,8 +128,15 @@ def __dir__():
 if TYPE_CHECKING:  # for type checkers and IDEs
     from . import shapes
     from ._bulk import BulkShape, bulk_shape
-    from ._calibrate import Calibration, Interval, Positive, Unbounded, calibrate
-    from ._cases import Case, rebound_case, runout_case
+    from ._calibrate import (
+        Calibration,
+        Interval,
+        Positive,
+        Unbounded,
+        calibrate,
+        finite_difference_model,
+    )
+    from ._cases import Case, rebound_case, repose_case, runout_case
     from ._checkpoint import load_simulation, save_simulation
     from ._contact import ContactHistory, ContactModel
     from ._demparams import (

@@ -39,3 +39,20 @@ def test_shapes_are_a_public_submodule_that_needs_no_jax():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False", out
     assert "jd.shapes.tetrahedron(0.005).place([0, 0, 0.1], [1, 0, 0, 0])" in DOCS
+
+
+def test_type_checking_block_imports_every_exported_name():
+    """IDEs, type checkers and the API reference (griffe) read the names from it."""
+    import ast
+
+    tree = ast.parse(Path(jd.__file__).read_text())
+    blocks = [n for n in tree.body if isinstance(n, ast.If)]
+    block = next(n for n in blocks if "TYPE_CHECKING" in ast.unparse(n.test))
+    imported = {a.name for n in ast.walk(block) if isinstance(n, ast.ImportFrom) for a in n.names}
+    assert set(jd.__all__) <= imported, sorted(set(jd.__all__) - imported)
+
+
+def test_every_public_name_is_in_the_api_reference():
+    reference = (Path(__file__).parent.parent / "docs" / "reference.md").read_text()
+    missing = [n for n in jd.__all__ if f"::: jaxdem.{n}\n" not in reference]
+    assert not missing, f"add to docs/reference.md: {missing}"

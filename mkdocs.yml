@@ -1,0 +1,61 @@
+site_name: jaxdem
+site_description: Differentiable, vectorized discrete element method in JAX
+repo_url: https://github.com/jaxdem/jaxdem
+docs_dir: docs
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+nav:
+  - Home: index.md
+  - Guide:
+      - API and design: api.md
+      - Contact model: model.md
+      - Parameters: parameters.md
+      - Self-gravity: gravity.md
+      - Ensembles and gradients: gradients.md
+      - Rubble piles: rubble_piles.md
+      - Brazil nut: brazil_nut.md
+      - Errors: errors.md
+      - Performance: performance.md
+  - Notebooks:
+      - Quick start: notebooks/quickstart.ipynb
+      - Shapes: notebooks/shapes.ipynb
+      - Ensembles: notebooks/ensembles.ipynb
+      - Calibration: notebooks/calibration.ipynb
+      - Rubble piles: notebooks/rubble_piles.ipynb
+      - Brazil nut: notebooks/brazil_nut.ipynb
+  - API reference: reference.md
+plugins:
+  - search
+  - mkdocs-jupyter:
+      # executed at build time, so the pages show their plots; the four that take
+      # minutes are shown as stored (the slow test job executes all six)
+      execute: true
+      execute_ignore:
+        - notebooks/shapes.ipynb
+        - notebooks/calibration.ipynb
+        - notebooks/rubble_piles.ipynb
+        - notebooks/brazil_nut.ipynb
+      allow_errors: false
+      include_source: true
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: google
+            docstring_options:
+              warn_missing_types: false
+              warn_unknown_params: false
+            show_root_heading: true
+            show_source: false
+            members_order: source
+markdown_extensions:
+  - admonition
+  - tables
+  - pymdownx.highlight
+  - pymdownx.superfences
+  - pymdownx.arithmatex:
+      generic: true
