@@ -1,6 +1,5 @@
 site_name: jaxdem
 site_description: Differentiable, vectorized discrete element method in JAX
-repo_url: https://github.com/jaxdem/jaxdem
 docs_dir: docs
 theme:
   name: material
