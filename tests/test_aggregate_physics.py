@@ -502,8 +502,8 @@ def test_torques_at_member_centres_break_angular_momentum(x64, monkeypatch):
     p0 = np.asarray(sim.state.momentum())
     original = _integrate.body_sums
 
-    def at_centres(force, torque, arm, body, n_bodies, naive=False):
-        return original(force, jnp.zeros_like(torque), arm, body, n_bodies, naive)
+    def at_centres(force, torque, arm, body, n_bodies):
+        return original(force, jnp.zeros_like(torque), arm, body, n_bodies)
 
     monkeypatch.setattr(_integrate, "body_sums", at_centres)
 
