@@ -31,7 +31,7 @@ candidates, which the free-space distance test removes; true neighbours are
 always in adjacent (mod-grid) cells, so none is lost. The only cost of a
 spread-out system is a higher cell occupancy, which is measured and reported,
 so a full cell sets ``overflow`` and the driver grows ``cell_capacity`` (the
-knob :func:`jaxdem._simulation.grow` has). Flagging "left the grid" instead
+knob :func:`jaxdem._capacity.grow` has). Flagging "left the grid" instead
 would ask for a reallocation that cannot enlarge a grid fixed by the config.
 Shifted coordinates are clipped to 2^24 cells (a contraction, so again no
 neighbour is lost) to keep jax-md's int32 cell index from overflowing.

@@ -642,7 +642,7 @@ def test_grow_when_the_overflow_was_at_an_earlier_rebuild_of_the_chunk():
 
     import jax.numpy as jnp
 
-    from jaxdem._simulation import grow
+    from jaxdem._capacity import grow
 
     sim = jd.Simulation.create(
         np.array([[0.0, 0, 0], [3.0, 0, 0]]), 1.0, masses=1.0, material=jd.Material(k_n=1.0),
