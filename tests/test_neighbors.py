@@ -363,7 +363,7 @@ def _free_space_sim(backend, offset_pair, offset_all):
     )
 
 
-@pytest.mark.parametrize("backend", ["cell", JAXMD_SLOW])
+@pytest.mark.parametrize("backend", ["cell", JAXMD])
 @pytest.mark.parametrize(
     "offset_pair,offset_all",
     [((100.0, 0.0, 0.0), (0.0, 0.0, 0.0)), ((0.0, 0.5, 0.0), (-80.0, 35.0, 120.0))],
