@@ -29,14 +29,10 @@ nav:
 plugins:
   - search
   - mkdocs-jupyter:
-      # executed at build time, so the pages show their plots; the four that take
-      # minutes are shown as stored (the slow test job executes all six)
-      execute: true
-      execute_ignore:
-        - notebooks/shapes.ipynb
-        - notebooks/calibration.ipynb
-        - notebooks/rubble_piles.ipynb
-        - notebooks/brazil_nut.ipynb
+      # shown as stored: the notebooks are committed with the outputs of their full
+      # sizes (docs/index.md says how to render them again); the slow test job runs
+      # all six with small sizes
+      execute: false
       allow_errors: false
       include_source: true
   - mkdocstrings:

@@ -33,10 +33,12 @@ def _has_jaxmd():
     return True
 
 
+# Every jax-md variant runs in the default suite: twice (2026-12-18, after long runs of
+# other tests on the same worker) a worker of the slow job crashed with a segfault in a
+# jax-md test that passes alone, and the default suite never did; the cause is not found.
 JAXMD = pytest.param(
     "jaxmd", marks=pytest.mark.skipif(not _has_jaxmd(), reason="jax-md not installed")
 )
-JAXMD_SLOW = pytest.param("jaxmd", marks=[pytest.mark.slow, *JAXMD.marks])
 
 
 # -- reference ---------------------------------------------------------------
@@ -384,7 +386,7 @@ def test_collision_far_outside_initial_region(backend, offset_pair, offset_all):
     assert not bool(sim.state.nbrs.overflow)
 
 
-@pytest.mark.parametrize("backend", ["cell", JAXMD_SLOW])
+@pytest.mark.parametrize("backend", ["cell", JAXMD])
 def test_periodic_contact_across_face(backend):
     box = (0.1, 0.1, 0.1)
     pos = np.array([[0.1 - 1.2 * R, 0.05, 0.05], [1.2 * R, 0.05, 0.05]])  # 0.4 R gap via the face
