@@ -4,7 +4,7 @@ spin-up) and Table 3 (tidal disruption ratio), as ensembles of realizations.
 For every composition (grain shape), ``--realizations`` progenitors are made
 (``jaxdem.make_progenitor``: collapse until the kinetic energy has stopped
 falling; seeds 0, 1, ...) and the experiment runs on all of them in one
-vmapped ``jaxdem.Ensemble`` (``jaxdem._scenarios._experiments``). Printed: one
+vmapped ``jaxdem.Ensemble`` (``jaxdem.experiment_ensemble``). Printed: one
 row per composition with our mean +- standard error beside the paper's
 value (its piles hold 20,000 member spheres; ours ``--n``), then the JSON
 record.
@@ -43,7 +43,7 @@ def _paper(table, shape):
 
 
 def spin_row(result):
-    from jaxdem._scenarios._experiments import mean_and_stderr
+    from jaxdem.internal import mean_and_stderr
 
     ratios, kinds = [], []
     for r in result["reports"]:
@@ -63,7 +63,7 @@ def spin_row(result):
 
 
 def tidal_row(result):
-    from jaxdem._scenarios._experiments import mean_and_stderr
+    from jaxdem.internal import mean_and_stderr
 
     values = [r.get("disruption_ratio_percent") for r in result["reports"]]
     mean, err = mean_and_stderr(values)

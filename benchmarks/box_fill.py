@@ -71,7 +71,7 @@ def reduction(naive: bool):
     """The context the body sums are traced in: segment sums, or the naive member search."""
     import contextlib
 
-    from jaxdem._bodies import naive_member_search
+    from jaxdem.internal import naive_member_search
 
     return naive_member_search() if naive else contextlib.nullcontext()
 
@@ -82,8 +82,7 @@ def aggregate_ms(sim, repeats: int, dt: float = DT) -> float:
 
     import jax
 
-    from jaxdem._bodies import body_sums, member_motion
-    from jaxdem._rigid import rotate_bodies
+    from jaxdem.internal import body_sums, member_motion, rotate_bodies
 
     st, sy = sim.state, sim.system
     b = st.bodies
@@ -125,12 +124,11 @@ def _timed(fn, repeats):
 def measure(sim, steps: int, warm: int, repeats: int) -> dict:
     import jax
 
-    from jaxdem import _neighbors as nb
-    from jaxdem._integrate import accelerations
-    from jaxdem._runner import _specialized, advance
+    from jaxdem import advance
+    from jaxdem.internal import accelerations, build_neighbors, compiled_chunk, remap_history
 
     def run_path(s, k):  # what Simulation.run executes: parameters folded in
-        return dataclasses.replace(s, state=_specialized(s, k)(s.state))
+        return dataclasses.replace(s, state=compiled_chunk(s, k)(s.state))
 
     t0 = time.perf_counter()
     sim = run_path(sim, warm)
@@ -162,7 +160,7 @@ def measure(sim, steps: int, warm: int, repeats: int) -> dict:
 
     @jax.jit
     def rebuild(state):
-        fresh = nb.build(
+        fresh = build_neighbors(
             state.pos,
             state.radius,
             state.body,
@@ -170,7 +168,7 @@ def measure(sim, steps: int, warm: int, repeats: int) -> dict:
             pa.walls.position(state.time),
             pa.walls.normal,
         )
-        return nb.remap_history(
+        return remap_history(
             state.nbrs, fresh, state.contacts.pairs, state.contacts.walls, pa.walls.count
         )
 

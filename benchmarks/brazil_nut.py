@@ -30,7 +30,7 @@ PAPER = {"dumbbell": (18, 2000), "tetrahedron": (13, 1000), "diamond": (28, 1000
 def timed_shaking(shape, n, box, radius, cycles, samples):
     import jax
 
-    from jaxdem._scenarios._base import get_scenario
+    from jaxdem.internal import get_scenario
 
     scenario = get_scenario("brazil-nut")
     st = scenario.settings(n=n, shape=shape, box=box, intruder_radius=radius, samples=samples,

@@ -24,7 +24,7 @@ from box_fill import _timed, aggregate_ms
 
 
 def build(n: int, shape: str, fraction: float, every, dtype):
-    from jaxdem._scenarios.collapse import Collapse
+    from jaxdem.internal import Collapse
 
     scenario = Collapse()
     settings = scenario.settings(n=n, shape=shape, fraction=fraction, every=every)
@@ -46,8 +46,7 @@ def main():
 
     import jax
 
-    from jaxdem._integrate import contact_forces, gravity_field
-    from jaxdem._runner import _specialized
+    from jaxdem.internal import compiled_chunk, contact_forces, gravity_field
 
     t0 = time.perf_counter()
     sim, settings = build(n, args.shape, args.fraction, args.every, dtype)
@@ -56,7 +55,7 @@ def main():
     steps = k * (args.kicks or (1 if args.quick else 3))
 
     def run_path(s, m):
-        return dataclasses.replace(s, state=_specialized(s, m)(s.state))
+        return dataclasses.replace(s, state=compiled_chunk(s, m)(s.state))
 
     t0 = time.perf_counter()
     sim = run_path(sim, steps)  # compiles, and lets the first contacts form

@@ -22,7 +22,7 @@ from _common import apply_dtype, base_argparser, device_kind, emit, peak_rss_mb,
 
 def members(m: int, n: int, dtype, settle: int):
     import jaxdem as jd
-    from jaxdem._scenarios.box_fill import BoxFill
+    from jaxdem.internal import BoxFill
 
     scenario = BoxFill()
     sims = []
@@ -84,9 +84,9 @@ def main():
     plain = dataclasses.replace(
         ens, system=dataclasses.replace(ens.system, ensemble_axis=None)
     )  # jax.vmap without the ensemble-wide rebuild decision
-    from jaxdem._runner import _evolve
+    from jaxdem.internal import scan_steps
 
-    plain_fn = jax.jit(jax.vmap(lambda s, p: _evolve(s, p, plain.system, steps)[0].pos))
+    plain_fn = jax.jit(jax.vmap(lambda s, p: scan_steps(s, p, plain.system, steps).pos))
     t_plain = time_fn(lambda: plain_fn(plain.state, plain.params), repeats=repeats)["median_s"]
     plain_ratio = t_plain / rows[-1]["ensemble_s"]
     emit({

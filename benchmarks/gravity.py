@@ -102,8 +102,8 @@ def main():
     import jax
     import jax.numpy as jnp
 
-    from jaxdem import _gravity_fast as gf
-    from jaxdem._gravity import gravity_accelerations
+    from jaxdem.internal import gravity_accelerations
+    from jaxdem.internal import gravity_tree as gf
 
     n = args.n or (10_000 if args.quick else 100_000)
     repeats = args.repeats

@@ -25,9 +25,9 @@ from box_fill import DT, SHAPES, build_sim
 def _chunk(sim, steps):
     import dataclasses
 
-    from jaxdem._runner import _specialized
+    from jaxdem.internal import compiled_chunk
 
-    fn = _specialized(sim, steps)
+    fn = compiled_chunk(sim, steps)
     return lambda s: dataclasses.replace(s, state=fn(s.state))
 
 
@@ -36,7 +36,7 @@ def tumbling_errors(method: str, steps: int = 10_000) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from jaxdem._rigid import RotationSolver, quat_rotate, rotate_bodies
+    from jaxdem.internal import RotationSolver, quat_rotate, rotate_bodies
 
     inertia = jnp.asarray([[1.0, 2.0, 3.0]]) * 1e-9  # kg m^2, grain-sized
     w0 = jnp.asarray([[30.0, 100.0, 20.0]])  # rad/s: h w = 2.5e-4 at the box's dt

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import warnings
 from collections.abc import Callable, Sequence
 
 import equinox as eqx
@@ -26,18 +25,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._capacity import grow, resize_state
-from ._errors import InputError, OverlapError, OverlapWarning, SimulationError
+from ._capacity import resize_state
+from ._errors import InputError, SimulationError
 from ._runner import (
-    OVERLAP_FATAL,
-    OVERLAP_WARN,
     _check_multiple,
     _every,
     _evolve,
-    _progress,
-    _reset_overlap,
     _unit_segment,
+    check_overlaps,
     checked,
+    chunk_length,
+    drive,
 )
 from ._simulation import Simulation
 from ._state import State
@@ -216,37 +214,26 @@ class Ensemble(eqx.Module):
         or stop (the message names the member); ``callback(ensemble)`` runs
         after every chunk.
         """
-        n_steps = int(n_steps)
-        if n_steps < 0:
-            raise InputError(f"n_steps must be >= 0, got {n_steps}.")
-        k = _every(self.system)
-        _check_multiple(n_steps, self.system)
-        chunk = int(chunk or min(max(n_steps, 1), k * max(1000 // k, 1)))
-        _check_multiple(chunk, self.system, "chunk")
-        bar = _progress(n_steps, progress)
-        ens, done, warned = self, 0, False
-        try:
-            while done < n_steps:
-                n = min(chunk, n_steps - done)
-                start = _reset_overlap(ens)
-                while True:
-                    new = start.advance(n, throw=False)
-                    nbrs = jax.tree.map(lambda x: jnp.max(x, axis=0), new.state.nbrs)
-                    if not bool(nbrs.overflow):
-                        break
-                    start = start._with_config(grow(start.system.neighbors, nbrs))
-                ens, done = new, done + n
-                warned = ens._check(warned)
-                if bar is not None:
-                    bar.update(n)
-                if callback is not None:
-                    callback(ens)
-        finally:
-            if bar is not None:
-                bar.close()
-        return ens
+        n_steps, chunk = chunk_length(n_steps, self.system, chunk)
+        warned = False
 
-    def _check(self, warned: bool) -> bool:
+        def after_chunk(start, ens, n, done):
+            nonlocal warned
+            ens._check_finite()
+            step = int(np.max(ens.state.step_count))
+            warned = check_overlaps(ens.state.diagnostics.max_overlap, warned, where=f"step {step}")
+            if callback is not None:
+                callback(ens)
+            return ens
+
+        return drive(
+            self, n_steps, chunk, advance_chunk=lambda e, n: e.advance(n, throw=False),
+            lists=lambda e: jax.tree.map(lambda x: jnp.max(x, axis=0), e.state.nbrs),
+            resize=lambda e, cfg: e._with_config(cfg), after_chunk=after_chunk,
+            progress=progress,
+        )  # fmt: skip
+
+    def _check_finite(self) -> None:
         st = self.state
         finite = np.isfinite(np.asarray(st.pos)).reshape(self.size, -1).all(axis=1)
         if not finite.all():
@@ -255,22 +242,6 @@ class Ensemble(eqx.Module):
                 f"members {bad} became non-finite by step {int(np.max(st.step_count))}; reduce "
                 "dt or check their parameters (jaxdem.suggest_parameters)."
             )
-        ratio = np.asarray(st.diagnostics.max_overlap)
-        worst = int(np.argmax(ratio))
-        if ratio[worst] > OVERLAP_FATAL:
-            raise OverlapError(
-                f"member {worst}: overlap reached {100 * ratio[worst]:.1f}% of the smaller radius "
-                "(limit 50%); increase its k_n or reduce the speeds."
-            )
-        if ratio[worst] > OVERLAP_WARN and not warned:
-            warnings.warn(
-                f"member {worst}: overlaps up to {100 * ratio[worst]:.1f}% of the smaller radius "
-                "(above 3%); consider a stiffer k_n.",
-                OverlapWarning,
-                stacklevel=3,
-            )
-            return True
-        return warned
 
     def _with_config(self, cfg) -> Ensemble:
         state = jax.vmap(lambda s: resize_state(s, cfg))(self.state)

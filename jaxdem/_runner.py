@@ -25,7 +25,7 @@ from ._system import resolved
 if TYPE_CHECKING:
     from ._simulation import Simulation
 
-__all__ = ["run", "advance", "trajectory"]
+__all__ = ["run", "advance", "trajectory", "drive", "chunk_length", "check_overlaps"]
 
 OVERLAP_WARN = 0.03
 OVERLAP_FATAL = 0.5
@@ -228,6 +228,88 @@ def trajectory(
     return dataclasses.replace(sim, state=state), obs
 
 
+def chunk_length(n_steps: int, system, chunk: int | None, save_every: int | None = None):
+    """``n_steps`` and the chunk length of a run, checked (both ints)."""
+    n_steps = int(n_steps)
+    if n_steps < 0:
+        raise InputError(f"n_steps must be >= 0, got {n_steps}.")
+    if save_every is not None and save_every <= 0:
+        raise InputError(f"save_every must be a positive number of steps, got {save_every}.")
+    k = _every(system)
+    _check_multiple(n_steps, system)
+    chunk = int(chunk or save_every or min(max(n_steps, 1), k * max(1000 // k, 1)))
+    if save_every is not None and save_every % chunk:
+        raise InputError(f"save_every ({save_every}) must be a multiple of chunk ({chunk}).")
+    _check_multiple(chunk, system, "chunk")
+    return n_steps, chunk
+
+
+def drive(
+    x,
+    n_steps: int,
+    chunk: int,
+    *,
+    advance_chunk,
+    lists,
+    resize,
+    after_chunk,
+    prepare=None,
+    progress=True,
+):
+    """The chunk loop of :func:`run` and :meth:`jaxdem.Ensemble.run`.
+
+    ``x`` is a :class:`Simulation` or an :class:`Ensemble`. Per chunk of at most
+    ``chunk`` steps: ``advance_chunk(start, n)`` runs it from ``start`` (``x``
+    with its overlap diagnostic reset, then ``prepare``-d); while ``lists(new)`` (the neighbour
+    state, reduced over members) reports an overflow, the capacities grow
+    (``resize(start, cfg)``) and the chunk is redone from ``start``, so no contact is ever dropped;
+    then ``x = after_chunk(start, new, n, done)`` checks and records it (it
+    raises to stop). A progress bar follows the steps.
+    """
+    bar = _progress(n_steps, progress)
+    done = 0
+    try:
+        while done < n_steps:
+            n = min(chunk, n_steps - done)
+            start = _reset_overlap(x) if prepare is None else prepare(_reset_overlap(x))
+            new = advance_chunk(start, n)
+            while bool((nbrs := lists(new)).overflow):
+                start = resize(start, grow(start.system.neighbors, nbrs))
+                new = advance_chunk(start, n)
+            done += n
+            x = after_chunk(start, new, n, done)
+            if bar is not None:
+                bar.update(n)
+    finally:
+        if bar is not None:
+            bar.close()
+    return x
+
+
+def check_overlaps(ratio, warned: bool, *, where: str) -> bool:
+    """Stop (:class:`OverlapError`) above 50% of the smaller radius, warn once
+    (:class:`OverlapWarning`) above 3%; ``ratio`` per member (or one value),
+    ``where`` names the run in the message. Returns whether it has warned."""
+    ratio = np.atleast_1d(np.asarray(ratio))
+    worst = int(np.argmax(ratio))
+    who = f"member {worst}: " if ratio.size > 1 else ""
+    if ratio[worst] > OVERLAP_FATAL:
+        raise OverlapError(
+            f"{who}overlap reached {100 * ratio[worst]:.1f}% of the smaller radius by {where} "
+            "(limit 50%): the springs are far too soft for these speeds. Increase k_n or "
+            "reduce the speeds (jaxdem.suggest_parameters proposes k_n and dt)."
+        )
+    if ratio[worst] > OVERLAP_WARN and not warned:
+        warnings.warn(
+            f"{who}overlaps up to {100 * ratio[worst]:.1f}% of the smaller radius (above 3%); "
+            "consider a stiffer k_n (jaxdem.suggest_parameters).",
+            OverlapWarning,
+            stacklevel=5,  # check_overlaps, after_chunk, drive, run: the caller of run
+        )
+        return True
+    return warned
+
+
 def run(
     sim: Simulation,
     n_steps: int,
@@ -254,64 +336,32 @@ def run(
       ``writer`` at the end);
     - updates a progress bar.
     """
-    n_steps = int(n_steps)
-    if n_steps < 0:
-        raise InputError(f"n_steps must be >= 0, got {n_steps}.")
-    if save_every is not None and save_every <= 0:
-        raise InputError(f"save_every must be a positive number of steps, got {save_every}.")
-    k = _every(sim.system)
-    _check_multiple(n_steps, sim.system)
-    chunk = int(chunk or save_every or min(max(n_steps, 1), k * max(1000 // k, 1)))
-    if save_every is not None and save_every % chunk:
-        raise InputError(f"save_every ({save_every}) must be a multiple of chunk ({chunk}).")
-    _check_multiple(chunk, sim.system, "chunk")
-    bar = _progress(n_steps, progress)
+    n_steps, chunk = chunk_length(n_steps, sim.system, chunk, save_every)
     warned = False
-    done = 0
-    try:
-        while done < n_steps:
-            k = min(chunk, n_steps - done)
-            start = _reset_overlap(sim).with_gravity_plan()
-            while True:
-                new = dataclasses.replace(start, state=_specialized(start, k)(start.state))
-                if not bool(new.state.nbrs.overflow):
-                    break
-                cfg = grow(new.system.neighbors, new.state.nbrs)
-                start = _with_config(start, cfg)
-            sim = new
-            done += k
-            ratio = float(sim.state.diagnostics.max_overlap)
-            if not _finite(sim.state):
-                raise _nonfinite_error(start, k, writer)
-            if ratio > OVERLAP_FATAL:
-                raise OverlapError(
-                    f"overlap reached {100 * ratio:.1f}% of the smaller radius by step "
-                    f"{int(sim.state.step_count)} (limit 50%): the springs are far too soft "
-                    "for these speeds. Increase k_n or reduce the speeds "
-                    "(jaxdem.suggest_parameters proposes k_n and dt)."
-                )
-            if ratio > OVERLAP_WARN and not warned:
-                warned = True
-                warnings.warn(
-                    f"overlaps up to {100 * ratio:.1f}% of the smaller radius (above 3%); "
-                    "consider a stiffer k_n (jaxdem.suggest_parameters).",
-                    OverlapWarning,
-                    stacklevel=2,
-                )
-            if bar is not None:
-                bar.update(k)
-            at_save = save_every is not None and int(sim.state.step_count) % save_every == 0
-            if at_save or done == n_steps:
-                if writer is not None and (at_save or save_every is None):
-                    writer.write(sim)
-                    # A resume starts here without the tree's plan: rebuild it now too.
-                    sim = sim.with_gravity_plan(rebuild=True)
-            if callback is not None and (at_save or save_every is None or done == n_steps):
-                callback(sim)
-    finally:
-        if bar is not None:
-            bar.close()
-    return sim
+
+    def advance_chunk(start, n):
+        return dataclasses.replace(start, state=_specialized(start, n)(start.state))
+
+    def after_chunk(start, sim, n, done):
+        nonlocal warned
+        if not _finite(sim.state):
+            raise _nonfinite_error(start, n, writer)
+        step = int(sim.state.step_count)
+        warned = check_overlaps(sim.state.diagnostics.max_overlap, warned, where=f"step {step}")
+        at_save = save_every is not None and step % save_every == 0
+        if writer is not None and (at_save or (save_every is None and done == n_steps)):
+            writer.write(sim)
+            # A resume starts here without the tree's plan: rebuild it now too.
+            sim = sim.with_gravity_plan(rebuild=True)
+        if callback is not None and (at_save or save_every is None or done == n_steps):
+            callback(sim)
+        return sim
+
+    return drive(
+        sim, n_steps, chunk, advance_chunk=advance_chunk, lists=lambda s: s.state.nbrs,
+        resize=_with_config, after_chunk=after_chunk, prepare=lambda s: s.with_gravity_plan(),
+        progress=progress,
+    )  # fmt: skip
 
 
 def _finite(state) -> bool:

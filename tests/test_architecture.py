@@ -21,3 +21,23 @@ def test_imports_point_down_the_layers():
     out = subprocess.run([exe], cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-2000:]
     assert "1 kept, 0 broken" in out.stdout, out.stdout[-3000:]
+
+
+def test_benchmarks_import_no_private_module():
+    """The benchmarks reach the engine through jaxdem and jaxdem.internal only."""
+    import re
+
+    private = re.compile(r"^\s*(from|import) jaxdem\.?_|^\s*from jaxdem import _", re.M)
+    for path in sorted((ROOT / "benchmarks").glob("*.py")):
+        hits = [m.group(0).strip() for m in private.finditer(path.read_text())]
+        assert not hits, f"{path.name} imports private modules: {hits}; use jaxdem.internal"
+
+
+def test_internal_is_not_imported_by_the_package():
+    """jaxdem.internal sits on top: import jaxdem leaves it out, and no module uses it."""
+    code = "import jaxdem, sys; jaxdem.Simulation; print('jaxdem.internal' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert out.stdout.strip() == "False", out.stdout + out.stderr
+    for path in (ROOT / "jaxdem").rglob("*.py"):
+        if path.name != "internal.py":
+            assert "internal import" not in path.read_text(), path

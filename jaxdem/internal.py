@@ -1,0 +1,74 @@
+"""Internal hooks: the pieces of the step and of the driver that the
+repository's benchmarks time on their own.
+
+Not public API: these names may change between releases without a
+deprecation. ``import jaxdem`` does not import this module, and nothing in
+the package imports it; the benchmarks (``benchmarks/*.py``) import from it
+instead of from private modules (``tests/test_architecture.py`` checks).
+
+- :func:`compiled_chunk`: what :meth:`jaxdem.Simulation.run` executes per chunk.
+- :func:`scan_steps`: the steps with the parameters traced, as
+  :func:`jaxdem.advance` runs them (pure; ``vmap`` and ``grad`` through it).
+- Force assembly (:mod:`jaxdem._integrate`): ``accelerations``,
+  ``contact_forces``, ``gravity_field``; self-gravity alone:
+  ``gravity_accelerations`` (:mod:`jaxdem._gravity`); the tree code as
+  ``gravity_tree`` (:mod:`jaxdem._gravity_fast`: ``build_plan``, ``evaluate``
+  and its ``DEFAULT_*`` settings).
+- Rigid aggregates (:mod:`jaxdem._bodies`, :mod:`jaxdem._rigid`):
+  ``body_sums``, ``member_motion``, ``naive_member_search`` (the search
+  baseline the segment sums are measured against), ``rotate_bodies``,
+  ``RotationSolver``, ``quat_rotate``.
+- Neighbour lists (:mod:`jaxdem._neighbors`): ``build_neighbors``,
+  ``remap_history``.
+- Scenarios (:mod:`jaxdem._scenarios`): ``get_scenario``, ``BoxFill``,
+  ``Collapse``, and ``mean_and_stderr`` of the experiment tables.
+"""
+
+from __future__ import annotations
+
+from . import _gravity_fast as gravity_tree
+from ._bodies import body_sums, member_motion, naive_member_search
+from ._gravity import gravity_accelerations
+from ._integrate import accelerations, contact_forces, gravity_field
+from ._neighbors import build as build_neighbors
+from ._neighbors import remap_history
+from ._rigid import RotationSolver, quat_rotate, rotate_bodies
+from ._runner import _scan, _specialized
+from ._scenarios._base import get_scenario
+from ._scenarios._experiments import mean_and_stderr
+from ._scenarios.box_fill import BoxFill
+from ._scenarios.collapse import Collapse
+
+__all__ = [
+    "compiled_chunk",
+    "scan_steps",
+    "accelerations",
+    "contact_forces",
+    "gravity_field",
+    "gravity_accelerations",
+    "gravity_tree",
+    "body_sums",
+    "member_motion",
+    "naive_member_search",
+    "rotate_bodies",
+    "RotationSolver",
+    "quat_rotate",
+    "build_neighbors",
+    "remap_history",
+    "get_scenario",
+    "BoxFill",
+    "Collapse",
+    "mean_and_stderr",
+]
+
+
+def compiled_chunk(sim, n_steps: int):
+    """The compiled chunk :meth:`jaxdem.Simulation.run` executes:
+    ``fn(state) -> state`` after ``n_steps`` steps, with ``sim``'s parameters
+    folded in as constants (cached by their values)."""
+    return _specialized(sim, n_steps)
+
+
+def scan_steps(state, params, system, n_steps: int):
+    """``n_steps`` steps in one ``lax.scan`` with the parameters traced (pure)."""
+    return _scan(state, params, system, n_steps)
