@@ -140,3 +140,24 @@ def test_pile_properties_of_a_uniform_ball():
     )
     props = pile_properties(pos, np.full(20000, 1e-6), np.ones(20000), density=1.0)
     assert abs(props["bulk_radius_m"] / 100.0 - 1) < 0.01 and props["bound_fraction"] == 1.0
+
+
+def test_scenario_plots_leave_the_matplotlib_backend_alone(tmp_path):
+    """A scenario writes its PNG without matplotlib.use: a notebook keeps its inline plots."""
+    import matplotlib
+
+    from jaxdem._scenarios import get_scenario
+
+    before = matplotlib.get_backend()
+    matplotlib.use("svg")
+    try:
+        scenario = get_scenario("box-fill")
+        series = [
+            {"time_s": t, "kinetic_energy_J": 1e-3 / (1 + t), "bed_height_m": 0.05}
+            for t in (0.0, 0.1, 0.2)
+        ]
+        scenario.plot(series, tmp_path / "p.png", scenario.settings())
+        assert matplotlib.get_backend() == "svg"
+        assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
+    finally:
+        matplotlib.use(before)

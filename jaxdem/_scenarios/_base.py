@@ -101,3 +101,17 @@ def get_scenario(name: str) -> Scenario:
         ) from None
     module, cls = target.split(":")
     return getattr(importlib.import_module(module), cls)()
+
+
+def figure(nrows: int = 1, ncols: int = 1, **kwargs):
+    """``(fig, axes)`` of a matplotlib ``Figure`` that pyplot does not know.
+
+    A scenario writes its plots to files with it and never touches the
+    backend: ``matplotlib.use("Agg")`` in library code would switch a
+    notebook's inline backend off for the rest of the session. Save with
+    ``fig.savefig``; nothing needs closing.
+    """
+    from matplotlib.figure import Figure
+
+    fig = Figure(**kwargs)
+    return fig, fig.subplots(nrows, ncols)

@@ -21,7 +21,7 @@ import numpy as np
 
 from .._errors import InputError
 from . import _packing
-from ._base import Scenario
+from ._base import Scenario, figure
 
 MIXED = _packing.MIXED
 CLOUD_FRACTION = 0.2  # solid fraction of the initial aggregate cloud
@@ -170,19 +170,13 @@ class BoxFill(Scenario):
         }
 
     def plot(self, series, path, settings):
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
         t = [s["time_s"] for s in series]
-        fig, ax = plt.subplots(1, 2, figsize=(9, 3.5), constrained_layout=True)
+        fig, ax = figure(1, 2, figsize=(9, 3.5), constrained_layout=True)
         ax[0].semilogy(t, [max(s["kinetic_energy_J"], 1e-16) for s in series], "o-")
         ax[0].set(xlabel="time [s]", ylabel="kinetic energy [J]", title="settling")
         ax[1].plot(t, [100 * s["bed_height_m"] for s in series], "o-", color="C1")
         ax[1].set(xlabel="time [s]", ylabel="bed height [cm]", title=_title(settings))
         fig.savefig(path, dpi=120)
-        plt.close(fig)
 
 
 def _title(settings) -> str:

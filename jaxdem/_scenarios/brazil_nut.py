@@ -28,7 +28,7 @@ import numpy as np
 
 from .._errors import InputError
 from . import _packing
-from ._base import Scenario
+from ._base import Scenario, figure
 
 __all__ = ["BrazilNut", "rise_time", "GRAVEL"]
 
@@ -297,18 +297,13 @@ class BrazilNut(Scenario):
         return {"shape": shape.astype(np.int32), "intruder": intruder}
 
     def plot(self, series, path, settings):
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
         if not series:
             return
         period = 2.0 * math.pi / settings["omega"]
         t = np.array([s["time_s"] for s in series]) / period
         cyc = cycle_averages(series, settings)
         k = np.arange(len(cyc["intruder_m"])) + 0.5
-        fig, ax = plt.subplots(figsize=(6.5, 4), constrained_layout=True)
+        fig, ax = figure(figsize=(6.5, 4), constrained_layout=True)
         ax.plot(t, 100 * np.array([s["intruder_m"] for s in series]), color="C3", lw=0.5, alpha=0.4)
         ax.plot(k, 100 * np.asarray(cyc["intruder_m"]), "-", color="C3", label="intruder")
         ax.plot(k, 100 * np.asarray(cyc["grains_m"]), "--", color="C0", label="median grain")
@@ -318,7 +313,6 @@ class BrazilNut(Scenario):
                title=f"{settings['shape']} bed, {settings['intruder']} intruder")  # fmt: skip
         ax.legend(loc="best")
         fig.savefig(path, dpi=120)
-        plt.close(fig)
 
 
 def intruder_height(shape, q) -> float:

@@ -23,7 +23,7 @@ import numpy as np
 
 from .._errors import InputError
 from . import _packing
-from ._base import Scenario
+from ._base import Scenario, figure
 
 RADIUS = 50.0  # m
 DENSITY = 2700.0  # kg/m^3
@@ -206,13 +206,8 @@ class Collapse(Scenario):
         }
 
     def plot(self, series, path, settings):
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
         t = np.array([s["time_s"] for s in series]) / settings["t_ff_s"]
-        fig, ax = plt.subplots(1, 3, figsize=(13, 3.6), constrained_layout=True)
+        fig, ax = figure(1, 3, figsize=(13, 3.6), constrained_layout=True)
         e0 = abs(series[0]["total_energy_J"]) or 1.0
         for key, label in (("kinetic_energy_J", "kinetic"), ("potential_energy_J", "potential"),
                            ("total_energy_J", "total")):  # fmt: skip
@@ -228,7 +223,6 @@ class Collapse(Scenario):
         ax[2].set_title(f"{series[-1]['n_grains']} grains: packing "
                         f"{series[-1]['packing_fraction']:.2f}")  # fmt: skip
         fig.savefig(path, dpi=120)
-        plt.close(fig)
 
 
 def make_progenitor(

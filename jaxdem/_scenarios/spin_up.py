@@ -34,7 +34,7 @@ import numpy as np
 
 from .._errors import InputError
 from . import _packing
-from ._base import Scenario
+from ._base import Scenario, figure
 
 
 def add_pile_arguments(parser) -> None:
@@ -105,11 +105,6 @@ def pile_picture(directory, path, title: str) -> None:
     """PNG of the pile before (first snapshot) and after (latest) the experiment,
     projected on the progenitor's longest and shortest principal axes about each
     remnant's centre; grains coloured by body, shed ones grey."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from .. import _io
     from .._bulk import bulk_shape
     from .._checkpoint import load_simulation
@@ -120,7 +115,7 @@ def pile_picture(directory, path, title: str) -> None:
     sims = [load_simulation(snaps[0])[0], load_simulation(snaps[-1])[0]]
     shapes = [bulk_shape(sim, G=float(sim.params.G)) for sim in sims]
     axes = shapes[0].directions[:, [0, 2]]
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4.8), constrained_layout=True)
+    fig, ax = figure(1, 2, figsize=(10, 4.8), constrained_layout=True)
     for a, sim, shape, label in zip(ax, sims, shapes, ("before", "after"), strict=True):
         st = sim.state
         pos = np.asarray(st.pos, np.float64) + np.asarray(st.pos_lo, np.float64)
@@ -136,7 +131,6 @@ def pile_picture(directory, path, title: str) -> None:
     ax[1].legend(loc="upper right", fontsize=8)
     fig.suptitle(title)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def shed_of(entry) -> float:
@@ -286,14 +280,9 @@ class SpinUp(PileExperiment):
         }  # fmt: skip
 
     def plot(self, series, path, settings):
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
         ratio = np.array([e["spin_ratio"] for e in series])
         radius = np.array([e["bulk_radius_m"] for e in series])
-        fig, ax = plt.subplots(figsize=(6, 4), constrained_layout=True)
+        fig, ax = figure(figsize=(6, 4), constrained_layout=True)
         ax.plot(100.0 * ratio, radius, ".-")
         ax.axhline(settings["R0_m"] * (1 + settings["threshold"]), color="C3", ls="--",
                    label=f"disruption: +{settings['threshold']:.0%}")  # fmt: skip
@@ -304,6 +293,5 @@ class SpinUp(PileExperiment):
         ax.invert_xaxis()  # time runs left to right: the period shortens
         ax.legend()
         fig.savefig(path, dpi=120)
-        plt.close(fig)
         path = Path(path)
         pile_picture(path.parent, path.parent / "pile.png", "spin-up: the pile before and after")

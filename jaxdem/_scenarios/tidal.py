@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from .._errors import InputError
+from ._base import figure
 from .spin_up import (
     PileExperiment,
     add_pile_arguments,
@@ -156,15 +157,10 @@ class Tidal(PileExperiment):
         }  # fmt: skip
 
     def plot(self, series, path, settings):
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
         r = np.array([e["distance_roche"] for e in series])
         radius = np.array([e["bulk_radius_m"] for e in series])
         inbound = np.array([e["inbound"] for e in series])
-        fig, ax = plt.subplots(figsize=(6, 4), constrained_layout=True)
+        fig, ax = figure(figsize=(6, 4), constrained_layout=True)
         ax.plot(r[inbound], radius[inbound], ".-", label="inbound")
         ax.plot(r[~inbound], radius[~inbound], ".-", label="outbound")
         ax.axvline(1.0, color="0.5", ls=":", label="Roche distance")
@@ -175,6 +171,5 @@ class Tidal(PileExperiment):
                f"({settings.get('shape', 'sphere')})")  # fmt: skip
         ax.legend()
         fig.savefig(path, dpi=120)
-        plt.close(fig)
         path = Path(path)
         pile_picture(path.parent, path.parent / "pile.png", "flyby: the pile before and after")
