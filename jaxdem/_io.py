@@ -27,7 +27,7 @@ from ._errors import InputError
 _RESERVED = "_jaxdem_"  # prefix of root attributes used internally by the snapshot format
 _JSON_MARKER = _RESERVED + "json_attrs"  # JSON list of attr names stored as JSON strings
 _VERSION_ATTR, _IO_VERSION = _RESERVED + "io_version", 1
-_OUTPUT_PATTERNS = ("snap_*.h5", "*.vtp", "*.pvd", "*.png", "summary.json")
+_OUTPUT_PATTERNS = ("snap_*.h5", "*.vtp", "*.pvd", "*.png", "summary.json", "track.jsonl")
 _TMP_RE = re.compile(r"^\.(?P<name>.+)\.[0-9a-f]+\.tmp$")
 PathArg = str | os.PathLike
 
@@ -289,7 +289,8 @@ def prepare_output_dir(path: PathArg, *, overwrite: bool = False) -> Path:
 
     An existing empty directory is accepted. A non-empty one raises ``FileExistsError``
     unless ``overwrite=True``; then only jaxdem outputs (``snap_*.h5``, ``*.vtp``, ``*.pvd``,
-    ``*.png``, ``summary.json`` and leftover ``.<one of those>.<hex>.tmp``) are deleted, and
+    ``*.png``, ``summary.json``, a scenario's ``track.jsonl`` and leftover
+    ``.<one of those>.<hex>.tmp``) are deleted, and
     if anything else is present nothing is deleted and ``FileExistsError`` is raised.
     """
     out = Path(path)

@@ -219,6 +219,8 @@ def test_prepare_output_dir(tmp_path):
         "series.pvd",
         "plot.png",
         "summary.json",
+        "track.jsonl",  # a scenario's check-by-check track (jaxdem._scenarios._driver.TRACK)
+        ".track.jsonl.0a1b.tmp",
         ".snap_11.h5.0a1b.tmp",
     ):
         (new / name).write_bytes(b"x")
