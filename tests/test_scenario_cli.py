@@ -161,3 +161,15 @@ def test_scenario_plots_leave_the_matplotlib_backend_alone(tmp_path):
         assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
     finally:
         matplotlib.use(before)
+
+
+def test_compilation_cache_off_leaves_jax_alone(monkeypatch):
+    """JAXDEM_CACHE=off: enable_compilation_cache does not touch JAX's cache settings."""
+    import jax
+
+    from jaxdem._cli import enable_compilation_cache
+
+    before = jax.config.jax_compilation_cache_dir
+    monkeypatch.setenv("JAXDEM_CACHE", "off")
+    enable_compilation_cache()
+    assert jax.config.jax_compilation_cache_dir == before
