@@ -17,11 +17,7 @@ from ._scenarios import get_scenario, scenario_names
 def enable_compilation_cache() -> None:
     """Use JAX's persistent compilation cache (``$JAXDEM_CACHE`` or ~/.cache/jaxdem).
 
-    ``JAXDEM_CACHE=off`` leaves it off. Writing an entry serializes the
-    compiled executable, and in this jaxlib (0.10.2) that serialization has
-    crashed the process (a segfault in ``executable.serialize()``) in test
-    workers that had compiled hundreds of programs before; CI's slow job runs
-    with the cache off for that reason (``.ci/run``).
+    ``JAXDEM_CACHE=off`` leaves it off.
     """
     import jax
 

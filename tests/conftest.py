@@ -26,6 +26,39 @@ from jaxdem._cli import enable_compilation_cache
 enable_compilation_cache()
 
 
+def free_compiled_programs() -> None:
+    """Drop every compiled program: jaxdem's cache of compiled chunks and JAX's caches.
+
+    XLA:CPU maps each compiled kernel into memory on its own (code, constants,
+    data: about 670 mappings for one chunk of the step), and Linux allows a
+    process 65,530 mappings (``vm.max_map_count``). A test worker that keeps
+    every program it compiled runs out after about a hundred chunks, and the
+    next mmap inside XLA segfaults (seen in the slow job, inside compilation,
+    cache writes and execution alike). Freeing them returns the mappings.
+    """
+    import gc
+
+    from jaxdem import _runner
+
+    _runner._SPECIALIZED.clear()
+    jax.clear_caches()
+    gc.collect()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_after_each_module():
+    yield
+    free_compiled_programs()
+
+
+@pytest.fixture(autouse=True)
+def _free_compiled_after_each_slow_test(request):
+    """Slow tests compile large programs that later tests do not reuse."""
+    yield
+    if request.node.get_closest_marker("slow") is not None:
+        free_compiled_programs()
+
+
 def _set_x64(enabled: bool):
     previous = bool(jax.config.read("jax_enable_x64"))
     jax.config.update("jax_enable_x64", enabled)
