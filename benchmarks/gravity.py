@@ -3,8 +3,8 @@
 N particles of total mass 1 (G = 1) in a uniform sphere of radius 1 (default),
 a Plummer sphere (scale radius 1, truncated at 20) or two Plummer clumps (scale
 0.25, centres 2 apart). ``--method direct`` times the exact blocked sum
-(``jaxdem._gravity.gravity_accelerations``); ``--method fast`` the tree of
-``jaxdem._gravity_fast`` (host plan built once, reported as ``build_s``; the
+(``jaxdem.gravity.field.gravity_accelerations``); ``--method fast`` the tree of
+``jaxdem.gravity.tree`` (host plan built once, reported as ``build_s``; the
 timed part is the jitted evaluation from the plan).
 
 Errors are per-particle relative force errors ``|a - a_ref| / |a_ref|`` against

@@ -17,79 +17,79 @@ __version__ = "0.1.0"
 
 _EXPORTS = {
     # model
-    "Material": "_material",
-    "damping_coefficient": "_material",
-    "contact_duration": "_material",
-    "ContactModel": "_contact",
-    "ContactHistory": "_contact",
-    "Walls": "_walls",
-    "plane": "_walls",
-    "box": "_walls",
-    "no_walls": "_walls",
+    "Material": "physics.material",
+    "damping_coefficient": "physics.material",
+    "contact_duration": "physics.material",
+    "ContactModel": "physics.contact",
+    "ContactHistory": "physics.contact",
+    "Walls": "physics.walls",
+    "plane": "physics.walls",
+    "box": "physics.walls",
+    "no_walls": "physics.walls",
     # structure, state, step
-    "NeighborConfig": "_neighbors",
-    "NeighborList": "_neighbors",
-    "System": "_system",
-    "Params": "_system",
-    "State": "_state",
-    "step": "_integrate",
-    "Simulation": "_simulation",
-    "make_state": "_simulation",
-    "impulse_step": "_integrate",
-    "run": "_runner",
-    "advance": "_runner",
-    "trajectory": "_runner",
+    "NeighborConfig": "neighbors.lists",
+    "NeighborList": "neighbors.lists",
+    "System": "engine.system",
+    "Params": "engine.system",
+    "State": "engine.state",
+    "step": "engine.integrate",
+    "Simulation": "engine.simulation",
+    "make_state": "engine.simulation",
+    "impulse_step": "engine.integrate",
+    "run": "engine.runner",
+    "advance": "engine.runner",
+    "trajectory": "engine.runner",
     # ensembles, gradients, calibration
-    "Ensemble": "_ensemble",
-    "set_param": "_ensemble",
-    "get_param": "_ensemble",
-    "sweep": "_ensemble",
-    "Sweep": "_ensemble",
-    "calibrate": "_calibrate",
-    "Calibration": "_calibrate",
-    "Interval": "_calibrate",
-    "Positive": "_calibrate",
-    "Unbounded": "_calibrate",
-    "finite_difference_model": "_calibrate",
-    "Case": "_cases",
-    "rebound_case": "_cases",
-    "runout_case": "_cases",
-    "repose_case": "_cases",
+    "Ensemble": "engine.ensemble",
+    "set_param": "engine.ensemble",
+    "get_param": "engine.ensemble",
+    "sweep": "engine.ensemble",
+    "Sweep": "engine.ensemble",
+    "calibrate": "fit.calibrate",
+    "Calibration": "fit.calibrate",
+    "Interval": "fit.calibrate",
+    "Positive": "fit.calibrate",
+    "Unbounded": "fit.calibrate",
+    "finite_difference_model": "fit.calibrate",
+    "Case": "fit.cases",
+    "rebound_case": "fit.cases",
+    "runout_case": "fit.cases",
+    "repose_case": "fit.cases",
     # rubble piles
-    "BulkShape": "_bulk",
-    "bulk_shape": "_bulk",
-    "Encounter": "_system",
-    "load_pile": "_piles",
-    "pile_at_rest": "_piles",
-    "with_spin_up": "_piles",
-    "with_encounter": "_piles",
-    "flyby": "_piles",
-    "is_settled": "_piles",
-    "make_progenitor": "_scenarios.collapse",
-    "progenitors": "_scenarios._experiments",
-    "experiment_ensemble": "_scenarios._experiments",
+    "BulkShape": "scenarios.bulk",
+    "bulk_shape": "scenarios.bulk",
+    "Encounter": "engine.system",
+    "load_pile": "scenarios.piles",
+    "pile_at_rest": "scenarios.piles",
+    "with_spin_up": "scenarios.piles",
+    "with_encounter": "scenarios.piles",
+    "flyby": "scenarios.piles",
+    "is_settled": "scenarios.piles",
+    "make_progenitor": "scenarios.collapse",
+    "progenitors": "scenarios._experiments",
+    "experiment_ensemble": "scenarios._experiments",
     # the Brazil nut
-    "rise_time": "_scenarios.brazil_nut",
-    "cycle_averages": "_scenarios.brazil_nut",
-    "read_track": "_scenarios._driver",
+    "rise_time": "scenarios.brazil_nut",
+    "cycle_averages": "scenarios.brazil_nut",
+    "read_track": "scenarios._driver",
     # gravity
-    "Gravity": "_gravity",
-    "PointMasses": "_gravity",
-    "gravity_accelerations": "_gravity",
-    "gravity_potential_energy": "_gravity",
-    "G_SI": "_gravity",
+    "Gravity": "gravity.field",
+    "PointMasses": "gravity.field",
+    "gravity_accelerations": "gravity.field",
+    "gravity_potential_energy": "gravity.field",
+    "G_SI": "gravity.field",
     # parameters
-    "suggest_parameters": "_demparams",
-    "check_parameters": "_demparams",
-    "ParameterSuggestion": "_demparams",
-    "ParameterCheck": "_demparams",
+    "suggest_parameters": "fit.parameters",
+    "check_parameters": "fit.parameters",
+    "ParameterSuggestion": "fit.parameters",
+    "ParameterCheck": "fit.parameters",
     # output
-    "Output": "_output",
-    "resume": "_output",
-    "save_simulation": "_checkpoint",
-    "load_simulation": "_checkpoint",
-    "list_snapshots": "_io",
-    "run_scenario": "_scenarios._driver",
+    "Output": "io.output",
+    "resume": "io.output",
+    "save_simulation": "io.checkpoint",
+    "load_simulation": "io.checkpoint",
+    "list_snapshots": "io.files",
+    "run_scenario": "scenarios._driver",
     # errors
     "JaxdemWarning": "_errors",
     "OverlapWarning": "_errors",
@@ -127,25 +127,6 @@ def __dir__():
 
 if TYPE_CHECKING:  # for type checkers and IDEs
     from . import shapes
-    from ._bulk import BulkShape, bulk_shape
-    from ._calibrate import (
-        Calibration,
-        Interval,
-        Positive,
-        Unbounded,
-        calibrate,
-        finite_difference_model,
-    )
-    from ._cases import Case, rebound_case, repose_case, runout_case
-    from ._checkpoint import load_simulation, save_simulation
-    from ._contact import ContactHistory, ContactModel
-    from ._demparams import (
-        ParameterCheck,
-        ParameterSuggestion,
-        check_parameters,
-        suggest_parameters,
-    )
-    from ._ensemble import Ensemble, Sweep, get_param, set_param, sweep
     from ._errors import (
         InputError,
         JaxdemWarning,
@@ -156,25 +137,51 @@ if TYPE_CHECKING:  # for type checkers and IDEs
         PrecisionWarning,
         SimulationError,
     )
-    from ._gravity import (
+    from .engine.ensemble import Ensemble, Sweep, get_param, set_param, sweep
+    from .engine.integrate import impulse_step, step
+    from .engine.runner import advance, run, trajectory
+    from .engine.simulation import Simulation, make_state
+    from .engine.state import State
+    from .engine.system import Encounter, Params, System
+    from .fit.calibrate import (
+        Calibration,
+        Interval,
+        Positive,
+        Unbounded,
+        calibrate,
+        finite_difference_model,
+    )
+    from .fit.cases import Case, rebound_case, repose_case, runout_case
+    from .fit.parameters import (
+        ParameterCheck,
+        ParameterSuggestion,
+        check_parameters,
+        suggest_parameters,
+    )
+    from .gravity.field import (
         G_SI,
         Gravity,
         PointMasses,
         gravity_accelerations,
         gravity_potential_energy,
     )
-    from ._integrate import impulse_step, step
-    from ._io import list_snapshots
-    from ._material import Material, contact_duration, damping_coefficient
-    from ._neighbors import NeighborConfig, NeighborList
-    from ._output import Output, resume
-    from ._piles import flyby, is_settled, load_pile, pile_at_rest, with_encounter, with_spin_up
-    from ._runner import advance, run, trajectory
-    from ._scenarios._driver import read_track, run_scenario
-    from ._scenarios._experiments import experiment_ensemble, progenitors
-    from ._scenarios.brazil_nut import cycle_averages, rise_time
-    from ._scenarios.collapse import make_progenitor
-    from ._simulation import Simulation, make_state
-    from ._state import State
-    from ._system import Encounter, Params, System
-    from ._walls import Walls, box, no_walls, plane
+    from .io.checkpoint import load_simulation, save_simulation
+    from .io.files import list_snapshots
+    from .io.output import Output, resume
+    from .neighbors.lists import NeighborConfig, NeighborList
+    from .physics.contact import ContactHistory, ContactModel
+    from .physics.material import Material, contact_duration, damping_coefficient
+    from .physics.walls import Walls, box, no_walls, plane
+    from .scenarios._driver import read_track, run_scenario
+    from .scenarios._experiments import experiment_ensemble, progenitors
+    from .scenarios.brazil_nut import cycle_averages, rise_time
+    from .scenarios.bulk import BulkShape, bulk_shape
+    from .scenarios.collapse import make_progenitor
+    from .scenarios.piles import (
+        flyby,
+        is_settled,
+        load_pile,
+        pile_at_rest,
+        with_encounter,
+        with_spin_up,
+    )

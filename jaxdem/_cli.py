@@ -11,7 +11,7 @@ import json
 import os
 import sys
 
-from ._scenarios import get_scenario, scenario_names
+from .scenarios import get_scenario, scenario_names
 
 
 def enable_compilation_cache() -> None:
@@ -87,7 +87,7 @@ def main(argv=None) -> int:
             # contradicts a stored one is refused by run_scenario, naming both values.
             from pathlib import Path
 
-            from ._scenarios._driver import resumed_settings, stored_run
+            from .scenarios._driver import resumed_settings, stored_run
 
             directory = Path(args.resume)
             stored = stored_run(directory, args.scenario)
@@ -100,7 +100,7 @@ def main(argv=None) -> int:
         if dtype == "float64":
             jax.config.update("jax_enable_x64", True)
         enable_compilation_cache()
-        from ._scenarios._driver import run_scenario
+        from .scenarios._driver import run_scenario
 
         summary = run_scenario(
             args.scenario,

@@ -9,35 +9,35 @@ instead of from private modules (``tests/test_architecture.py`` checks).
 - :func:`compiled_chunk`: what :meth:`jaxdem.Simulation.run` executes per chunk.
 - :func:`scan_steps`: the steps with the parameters traced, as
   :func:`jaxdem.advance` runs them (pure; ``vmap`` and ``grad`` through it).
-- Force assembly (:mod:`jaxdem._integrate`): ``accelerations``,
+- Force assembly (:mod:`jaxdem.engine.integrate`): ``accelerations``,
   ``contact_forces``, ``gravity_field``; self-gravity alone:
-  ``gravity_accelerations`` (:mod:`jaxdem._gravity`); the tree code as
-  ``gravity_tree`` (:mod:`jaxdem._gravity_fast`: ``build_plan``, ``evaluate``
+  ``gravity_accelerations`` (:mod:`jaxdem.gravity.field`); the tree code as
+  ``gravity_tree`` (:mod:`jaxdem.gravity.tree`: ``build_plan``, ``evaluate``
   and its ``DEFAULT_*`` settings).
-- Rigid aggregates (:mod:`jaxdem._bodies`, :mod:`jaxdem._rigid`):
+- Rigid aggregates (:mod:`jaxdem.physics.bodies`, :mod:`jaxdem.physics.rigid`):
   ``body_sums``, ``member_motion``, ``naive_member_search`` (the search
   baseline the segment sums are measured against), ``rotate_bodies``,
   ``RotationSolver``, ``quat_rotate``.
-- Neighbour lists (:mod:`jaxdem._neighbors`): ``build_neighbors``,
+- Neighbour lists (:mod:`jaxdem.neighbors.lists`): ``build_neighbors``,
   ``remap_history``.
-- Scenarios (:mod:`jaxdem._scenarios`): ``get_scenario``, ``BoxFill``,
+- Scenarios (:mod:`jaxdem.scenarios`): ``get_scenario``, ``BoxFill``,
   ``Collapse``, and ``mean_and_stderr`` of the experiment tables.
 """
 
 from __future__ import annotations
 
-from . import _gravity_fast as gravity_tree
-from ._bodies import body_sums, member_motion, naive_member_search
-from ._gravity import gravity_accelerations
-from ._integrate import accelerations, contact_forces, gravity_field
-from ._neighbors import build as build_neighbors
-from ._neighbors import remap_history
-from ._rigid import RotationSolver, quat_rotate, rotate_bodies
-from ._runner import _scan, _specialized
-from ._scenarios._base import get_scenario
-from ._scenarios._experiments import mean_and_stderr
-from ._scenarios.box_fill import BoxFill
-from ._scenarios.collapse import Collapse
+from .engine.forces import accelerations, contact_forces, gravity_field
+from .engine.runner import _scan, _specialized
+from .gravity import tree as gravity_tree
+from .gravity.field import gravity_accelerations
+from .neighbors.lists import build as build_neighbors
+from .neighbors.lists import remap_history
+from .physics.bodies import body_sums, member_motion, naive_member_search
+from .physics.rigid import RotationSolver, quat_rotate, rotate_bodies
+from .scenarios._base import get_scenario
+from .scenarios._experiments import mean_and_stderr
+from .scenarios.box_fill import BoxFill
+from .scenarios.collapse import Collapse
 
 __all__ = [
     "compiled_chunk",

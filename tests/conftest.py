@@ -38,7 +38,7 @@ def free_compiled_programs() -> None:
     """
     import gc
 
-    from jaxdem import _runner
+    from jaxdem.engine import runner as _runner
 
     _runner._SPECIALIZED.clear()
     jax.clear_caches()

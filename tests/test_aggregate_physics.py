@@ -29,9 +29,10 @@ import pytest
 from conftest import zero_crossing
 
 import jaxdem as jd
-from jaxdem import _integrate, shapes
-from jaxdem._bodies import bodies_from_members, body_sums
-from jaxdem._rigid import quat_rotate
+from jaxdem import shapes
+from jaxdem.engine import forces as _forces
+from jaxdem.physics.bodies import bodies_from_members, body_sums
+from jaxdem.physics.rigid import quat_rotate
 
 R, RHO, K_N, G = 0.0025, 2700.0, 2.827e5, 9.81
 M1 = 4.0 / 3.0 * math.pi * RHO * R**3  # member sphere mass [kg]
@@ -437,7 +438,7 @@ def _dL_dt(state, params, system):
     """Per-member contact force F_i and torque T_i (about the centre), and dL/dt about the
     origin with body torques sum (r_i - R) x F_i + T_i (engine) and sum (r_i - R) x F_i
     (forces at the member centres)."""
-    f, t, _, _ = _integrate.contact_forces(state, params, system, state.vel, state.spin, state.time)
+    f, t, _, _ = _forces.contact_forces(state, params, system, state.vel, state.spin, state.time)
     b = state.bodies
     arm = quat_rotate(b.quat[state.body], b.offsets)
     f_b, t_engine = body_sums(f, t, arm, state.body, b.count)
@@ -500,12 +501,12 @@ def test_torques_at_member_centres_break_angular_momentum(x64, monkeypatch):
     sim = _spinning_dumbbells()
     l0 = _angular_momentum(sim.state.bodies)
     p0 = np.asarray(sim.state.momentum())
-    original = _integrate.body_sums
+    original = _forces.body_sums
 
     def at_centres(force, torque, arm, body, n_bodies):
         return original(force, jnp.zeros_like(torque), arm, body, n_bodies)
 
-    monkeypatch.setattr(_integrate, "body_sums", at_centres)
+    monkeypatch.setattr(_forces, "body_sums", at_centres)
 
     @jax.jit  # traced here, with the patch (a fresh function: no cached trace)
     def advance(state):

@@ -141,7 +141,7 @@ def test_mixed_spheres_and_aggregates_run_under_jit_and_vmap():
 
 def test_naive_and_segment_reductions_agree(x64):
     """The benchmark's member search (an internal hook, not in System) gives the same run."""
-    from jaxdem._bodies import naive_member_search
+    from jaxdem.physics.bodies import naive_member_search
 
     sim = _two_dumbbells()
     a = sim.run(4000, progress=False)

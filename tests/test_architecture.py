@@ -20,14 +20,17 @@ def test_imports_point_down_the_layers():
     exe = shutil.which("lint-imports") or str(Path(sys.executable).parent / "lint-imports")
     out = subprocess.run([exe], cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-2000:]
-    assert "1 kept, 0 broken" in out.stdout, out.stdout[-3000:]
+    assert " 0 broken" in out.stdout and "kept" in out.stdout, out.stdout[-3000:]
 
 
 def test_benchmarks_import_no_private_module():
     """The benchmarks reach the engine through jaxdem and jaxdem.internal only."""
     import re
 
-    private = re.compile(r"^\s*(from|import) jaxdem\.?_|^\s*from jaxdem import _", re.M)
+    # anything but ``jaxdem`` itself and ``jaxdem.internal``
+    private = re.compile(
+        r"^\s*(from|import) jaxdem\.(?!internal\b)\w|^\s*from jaxdem import _", re.M
+    )
     for path in sorted((ROOT / "benchmarks").glob("*.py")):
         hits = [m.group(0).strip() for m in private.finditer(path.read_text())]
         assert not hits, f"{path.name} imports private modules: {hits}; use jaxdem.internal"

@@ -21,7 +21,7 @@ import pytest
 import jaxdem as jd
 from jaxdem import shapes
 from jaxdem._cli import main as cli_main
-from jaxdem._scenarios._driver import run_scenario
+from jaxdem.scenarios._driver import run_scenario
 
 _EVENTS: list[str] = []
 _COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",

@@ -1,5 +1,5 @@
 """The Brazil nut scenario: rise-time measurement, shaken walls that keep their
-contacts, and the scenario end to end on a tiny bed (jaxdem._scenarios.brazil_nut)."""
+contacts, and the scenario end to end on a tiny bed (jaxdem.scenarios.brazil_nut)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
-from jaxdem._scenarios.brazil_nut import rise_time
+from jaxdem.scenarios.brazil_nut import rise_time
 
 D = 0.005  # one grain diameter [m]
 

@@ -1,4 +1,4 @@
-"""Bulk shape of a pile (jaxdem._bulk): largest remnant by friends of friends,
+"""Bulk shape of a pile (jaxdem.scenarios.bulk): largest remnant by friends of friends,
 equivalent ellipsoid, spin and critical period, against closed forms."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
-from jaxdem._bulk import ellipsoid_axes, friends_of_friends
+from jaxdem.scenarios.bulk import ellipsoid_axes, friends_of_friends
 
 S = 1.0  # sphere radius [m]; lattice spacing 2 S (touching spheres)
 

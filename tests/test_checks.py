@@ -1,5 +1,5 @@
 """Checks at creation: the time step against the stability limit, initial overlaps,
-the precision guard (jaxdem._checks)."""
+the precision guard (jaxdem.engine.checks)."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import pytest
 from conftest import rollout
 
 import jaxdem as jd
-from jaxdem._bodies import contact_inertia, mass_properties
-from jaxdem._checks import critical_omega_dt
+from jaxdem.engine.checks import critical_omega_dt
+from jaxdem.physics.bodies import contact_inertia, mass_properties
 from jaxdem.shapes import SHAPES
 
 S, RHO, K_N = 0.01, 2700.0, 2.827e5

@@ -27,8 +27,8 @@ import pytest
 from conftest import CHUNK, rollout, tree_allclose
 
 import jaxdem as jd
-from jaxdem import _contact as C
-from jaxdem import _vec as V
+from jaxdem.physics import contact as C
+from jaxdem.physics import vec as V
 
 S = 0.01  # sphere radius [m]
 RHO = 2700.0  # density [kg/m^3]

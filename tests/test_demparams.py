@@ -1,4 +1,4 @@
-"""Tests for jaxdem._demparams (parameter suggestion and checks, docs/parameters.md)."""
+"""Tests for jaxdem.fit.parameters (parameter suggestion and checks, docs/parameters.md)."""
 
 from __future__ import annotations
 
@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 import jaxdem
-from jaxdem._demparams import (
+from jaxdem.fit.parameters import (
     ParameterCheck,
     ParameterSuggestion,
     check_parameters,
     suggest_parameters,
 )
-from jaxdem._material import contact_duration, damping_coefficient
+from jaxdem.physics.material import contact_duration, damping_coefficient
 
 # Box-fill benchmark (shared/peers/boxfill/README.md): r = 2.5 mm, rho = 2700 kg/m^3.
 R = 0.0025

@@ -56,7 +56,7 @@ def _primitives(jaxpr, out):
 def test_rebuild_is_one_cond_for_the_ensemble_not_a_select():
     sims = [_lattice_sim(s) for s in range(2)]
     ens = jd.Ensemble.stack(sims)
-    from jaxdem._ensemble import _ensemble_evolve
+    from jaxdem.engine.ensemble import _ensemble_evolve
 
     jaxpr = jax.make_jaxpr(lambda s, p: _ensemble_evolve(s, p, ens.system, 4, 0))(
         ens.state, ens.params
@@ -67,7 +67,7 @@ def test_rebuild_is_one_cond_for_the_ensemble_not_a_select():
     # Plain vmap of the single-run step turns the rebuild cond into a select
     # (the conds left are the contact law's fusion stages, ``_fusion.stage``).
     single = jd.Ensemble.stack(sims).member(0).system
-    from jaxdem._runner import _evolve
+    from jaxdem.engine.runner import _evolve
 
     plain = jax.make_jaxpr(jax.vmap(lambda s, p: _evolve(s, p, single, 4)[0]))(
         ens.state, ens.params

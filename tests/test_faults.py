@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
-from jaxdem import _io
-from jaxdem._scenarios._driver import run_scenario
+from jaxdem.io import files as _io
+from jaxdem.scenarios._driver import run_scenario
 
 SMALL = dict(n=60, steps=300, spacing=0.012, progress=False, save_every=100)
 CLI = [sys.executable, "-m", "jaxdem._cli", "run", "box-fill"]
@@ -71,8 +71,8 @@ def test_kill_while_writing_a_snapshot_loses_nothing(tmp_path):
     part = tmp_path / "part"
     script = textwrap.dedent(f"""
         import sys, time
-        from jaxdem import _io
-        from jaxdem._scenarios._driver import run_scenario
+        from jaxdem.io import files as _io
+        from jaxdem.scenarios._driver import run_scenario
         fsync = _io._fsync_path
         def hang(path):
             if "snap_00000200" in str(path) and str(path).endswith(".tmp"):

@@ -1,4 +1,4 @@
-"""Float-pair positions (jaxdem._floatpair): exact under jit, and contacts resolved in
+"""Float-pair positions (jaxdem.physics.floatpair): exact under jit, and contacts resolved in
 float32 far from the origin as in float64."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
-from jaxdem import _floatpair as fp
+from jaxdem.physics import floatpair as fp
 
 S, RHO, K_N, G_MOON = 0.0025, 2700.0, 2.827e5, 1.62
 
@@ -58,7 +58,7 @@ def test_overlap_is_rounded_at_its_own_scale():
     round-off of the overlap itself (and 1e-14 m), and every sign agrees: the plain
     ``s - |x_j - x_i|`` in float32 is off by up to half an ulp of the distance,
     2.3e-10 m."""
-    from jaxdem._vec import V3
+    from jaxdem.physics.vec import V3
 
     rng = np.random.default_rng(2)
     n = 20_000

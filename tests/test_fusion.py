@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdem._fusion import MIN_ELEMENTS, stage
+from jaxdem.physics.fusion import MIN_ELEMENTS, stage
 
 N = MIN_ELEMENTS + 1  # the smallest size that gets a boundary
 

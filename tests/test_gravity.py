@@ -9,8 +9,8 @@ import pytest
 
 import jaxdem as jd
 from jaxdem import shapes
-from jaxdem._gravity import gravity_accelerations, gravity_potential_energy
-from jaxdem._integrate import _impulse
+from jaxdem.engine.integrate import _impulse
+from jaxdem.gravity.field import gravity_accelerations, gravity_potential_energy
 
 
 def _reference(x, m, eps):

@@ -1,4 +1,4 @@
-"""The fast gravity tree (jaxdem._gravity_fast) against the exact direct sum."""
+"""The fast gravity tree (jaxdem.gravity.tree) against the exact direct sum."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
-from jaxdem import _gravity_fast as gf
-from jaxdem._gravity import gravity_accelerations
+from jaxdem.gravity import tree as gf
+from jaxdem.gravity.field import gravity_accelerations
 
 RMS_TARGET, P99_TARGET = 1e-3, 1e-2
 
@@ -64,7 +64,7 @@ def test_accuracy_target(dist):
 
 
 def test_against_direct_kernel_with_softening():
-    """Same result as the exact direct kernel of jaxdem._gravity, softened, SI G."""
+    """Same result as the exact direct kernel of jaxdem.gravity.field, softened, SI G."""
     n, eps = 3000, 0.02
     pos, m = _cloud("plummer", n, seed=3)
     p, q = jnp.asarray(pos, jnp.float32), jnp.asarray(m * 1e10, jnp.float32)

@@ -1,4 +1,4 @@
-"""Tests for jaxdem._io (HDF5 snapshots, VTP/PVD writers, output directories)."""
+"""Tests for jaxdem.io.files (HDF5 snapshots, VTP/PVD writers, output directories)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import h5py
 import numpy as np
 import pytest
 
-from jaxdem._io import (
+from jaxdem.io.files import (
     latest_snapshot,
     list_snapshots,
     prepare_output_dir,
@@ -219,7 +219,7 @@ def test_prepare_output_dir(tmp_path):
         "series.pvd",
         "plot.png",
         "summary.json",
-        "track.jsonl",  # a scenario's check-by-check track (jaxdem._scenarios._driver.TRACK)
+        "track.jsonl",  # a scenario's check-by-check track (jaxdem.scenarios._driver.TRACK)
         ".track.jsonl.0a1b.tmp",
         ".snap_11.h5.0a1b.tmp",
     ):

@@ -1,6 +1,6 @@
 """Neighbour lists: every backend against an O(N^2) reference, overflow recovery,
 unbounded free space, periodic faces, the skin criterion, and contact history
-across rebuilds (jaxdem._neighbors, jaxdem._neighbors_jaxmd).
+across rebuilds (jaxdem.neighbors.lists, jaxdem.neighbors.jaxmd).
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
-from jaxdem import _neighbors as nb
-from jaxdem._contact import ContactHistory
+from jaxdem.neighbors import lists as nb
+from jaxdem.physics.contact import ContactHistory
 
 R = 0.01  # sphere radius [m]
 RHO = 2700.0  # density [kg/m^3]
@@ -644,7 +644,7 @@ def test_grow_when_the_overflow_was_at_an_earlier_rebuild_of_the_chunk():
 
     import jax.numpy as jnp
 
-    from jaxdem._capacity import grow
+    from jaxdem.engine.capacity import grow
 
     sim = jd.Simulation.create(
         np.array([[0.0, 0, 0], [3.0, 0, 0]]), 1.0, masses=1.0, material=jd.Material(k_n=1.0),

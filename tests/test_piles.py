@@ -1,5 +1,5 @@
 """Progenitors at rest, spin-up and the free-falling frame inside the step
-(jaxdem._piles, jaxdem._spinup, jaxdem._tidal)."""
+(jaxdem.scenarios.piles, jaxdem.engine.spinup, jaxdem.gravity.tidal)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
-from jaxdem._spinup import pile_frame
-from jaxdem._tidal import hyperbolic_orbit
+from jaxdem.engine.spinup import pile_frame
+from jaxdem.gravity.tidal import hyperbolic_orbit
 
 S, RHO = 0.01, 2000.0
 GM_EARTH, R_EARTH = 3.986004e14, 6.371e6

@@ -22,10 +22,10 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 import jaxdem as jd
-from jaxdem._contact import ContactGeometry, ContactHistory, ContactModel, contact_law
-from jaxdem._forces import Particles, pair_forces
-from jaxdem._neighbors import NeighborConfig
-from jaxdem._vec import V3
+from jaxdem.engine.forces import Particles, pair_forces
+from jaxdem.neighbors.lists import NeighborConfig
+from jaxdem.physics.contact import ContactGeometry, ContactHistory, ContactModel, contact_law
+from jaxdem.physics.vec import V3
 
 pytestmark = pytest.mark.usefixtures("x64")
 # derandomized: CI sees the same examples on every run (a failure is reproducible)

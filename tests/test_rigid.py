@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdem._rigid import RotationSolver, quat_mul, quat_rotate, rotate_bodies
+from jaxdem.physics.rigid import RotationSolver, quat_mul, quat_rotate, rotate_bodies
 
 INERTIA = (1.0, 2.0, 3.0)  # asymmetric, principal moments [kg m^2]
 W0 = ((0.3, 1.0, 0.2), (1.0, 0.05, 0.05), (0.02, 0.03, 1.0))  # three bodies [rad/s]

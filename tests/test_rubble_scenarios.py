@@ -1,5 +1,5 @@
 """The rubble-pile experiments as commands: progenitors made until settled, spin-up to
-disruption, the flyby past the Earth (jaxdem._scenarios.spin_up, .tidal)."""
+disruption, the flyby past the Earth (jaxdem.scenarios.spin_up, .tidal)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
-from jaxdem._scenarios._driver import run_scenario
-from jaxdem._scenarios.tidal import R_EARTH, RHO_EARTH, distance_at, roche_distance
+from jaxdem.scenarios._driver import run_scenario
+from jaxdem.scenarios.tidal import R_EARTH, RHO_EARTH, distance_at, roche_distance
 
 QUIET = dict(progress=False, vtk=False)
 
@@ -95,7 +95,7 @@ def test_flyby_records_distance_and_outcome(pile_file, tmp_path):
 
 
 def test_flyby_distance_matches_the_orbit(x64):
-    from jaxdem._tidal import hyperbolic_orbit
+    from jaxdem.gravity.tidal import hyperbolic_orbit
 
     settings = {"q": 1.2, "v_inf": 6000.0, "t_peri_s": 3000.0}
     gm = 6.674e-11 * 5.972e24

@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from jaxdem import _io
-from jaxdem._scenarios._driver import run_scenario
+from jaxdem.io import files as _io
+from jaxdem.scenarios._driver import run_scenario
 
 SMALL = dict(n=60, steps=300, spacing=0.012, progress=False, save_every=100)
 
@@ -97,7 +97,7 @@ def test_box_fill_with_aggregates(tmp_path, shape):
 
 def test_aggregate_cloud_has_no_overlaps_and_fits_the_box():
     from jaxdem import shapes as _shapes
-    from jaxdem._scenarios.box_fill import BoxFill, cloud, grain_counts
+    from jaxdem.scenarios.box_fill import BoxFill, cloud, grain_counts
 
     assert grain_counts("mixed", 6400) == {
         "dumbbell": 640, "diamond": 320, "tetrahedron": 320, "rod": 320, "cube": 160
@@ -131,7 +131,7 @@ def test_collapse_scenario_reports_the_pile(tmp_path, x64):
 
 
 def test_pile_properties_of_a_uniform_ball():
-    from jaxdem._scenarios.collapse import pile_properties
+    from jaxdem.scenarios.collapse import pile_properties
 
     rng = np.random.default_rng(0)
     u = rng.normal(size=(20000, 3))
@@ -146,7 +146,7 @@ def test_scenario_plots_leave_the_matplotlib_backend_alone(tmp_path):
     """A scenario writes its PNG without matplotlib.use: a notebook keeps its inline plots."""
     import matplotlib
 
-    from jaxdem._scenarios import get_scenario
+    from jaxdem.scenarios import get_scenario
 
     before = matplotlib.get_backend()
     matplotlib.use("svg")

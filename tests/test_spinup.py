@@ -1,4 +1,4 @@
-"""The spin-up increment (jaxdem._spinup): exactly dL per application about the
+"""The spin-up increment (jaxdem.engine.spinup): exactly dL per application about the
 centre of mass, linear momentum unchanged, and a rigid pile's period L / I."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
-from jaxdem._spinup import pile_frame, spin_up_kick
+from jaxdem.engine.spinup import pile_frame, spin_up_kick
 
 S, RHO = 0.01, 2000.0
 

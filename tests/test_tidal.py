@@ -1,4 +1,4 @@
-"""The free-falling frame of a tidal encounter (jaxdem._tidal): the closed-form
+"""The free-falling frame of a tidal encounter (jaxdem.gravity.tidal): the closed-form
 hyperbola, the tidal field without cancellation, and its closed forms."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdem._tidal import hyperbolic_orbit, orbit_elements, tidal_acceleration
+from jaxdem.gravity.tidal import hyperbolic_orbit, orbit_elements, tidal_acceleration
 
 GM_EARTH = 3.986004e14  # m^3/s^2
 R_EARTH = 6.371e6  # m

@@ -1,5 +1,5 @@
 """Walls: prescribed oscillation, a sphere riding / launched by a shaken floor,
-momentum transfer from a moving wall, open and closed boxes (jaxdem._walls).
+momentum transfer from a moving wall, open and closed boxes (jaxdem.physics.walls).
 """
 
 from __future__ import annotations

@@ -1,0 +1,447 @@
+"""Fitting parameters to measurements by gradient descent (optax), with uncertainties.
+
+:func:`calibrate` minimises the least-squares misfit
+
+    L(p) = 1/2 sum_i ((model(p)_i - measured_i) / sigma_i)^2
+
+over named parameters ``p``, each kept inside its bounds by a smooth
+bijection from an unconstrained variable (:class:`Interval`,
+:class:`Positive`). The optimiser is any ``optax`` transformation (default:
+L-BFGS with a zoom line search); the gradient is ``jax.grad`` through the
+whole simulation. At the optimum the Gauss-Newton approximation of the
+Hessian, ``H = J^T J`` with ``J = d residuals / d p``, gives the covariance
+``s^2 H^-1`` (``s^2 = 2 L / (m - n)`` when ``sigma`` is not given, else 1).
+
+Where the pathwise derivative of an outcome means nothing (a settled heap:
+its final shape is a staircase in ``mu_s``, flat where every contact sticks
+and jumping where one slips, and chaotic across realizations),
+:func:`finite_difference_model` gives a model of ensemble means whose
+derivative is a central difference over a finite step instead.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from collections.abc import Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .._errors import InputError
+
+__all__ = [
+    "calibrate",
+    "Calibration",
+    "Interval",
+    "Positive",
+    "Unbounded",
+    "finite_difference_model",
+]
+
+FORWARD_MAX = 8  # mode="auto" takes forward-mode gradients up to this many parameters
+
+
+@dataclasses.dataclass(frozen=True)
+class Interval:
+    """``lo < p < hi`` (the ends only in the limit): ``p = lo + (hi - lo) sigmoid(u)``."""
+
+    lo: float
+    hi: float
+
+    def __post_init__(self):
+        if not self.hi > self.lo:
+            raise InputError(f"Interval needs hi > lo, got ({self.lo}, {self.hi}).")
+
+    def forward(self, u):
+        return self.lo + (self.hi - self.lo) * jax.nn.sigmoid(u)
+
+    def inverse(self, p):
+        s = (p - self.lo) / (self.hi - self.lo)
+        return jnp.log(s) - jnp.log1p(-s)
+
+    def contains(self, p) -> bool:
+        return self.lo < p < self.hi
+
+
+@dataclasses.dataclass(frozen=True)
+class Positive:
+    """``p > lo`` (default 0): ``p = lo + scale softplus(u)``, ``scale`` sets the unit step."""
+
+    lo: float = 0.0
+    scale: float = 1.0
+
+    def forward(self, u):
+        return self.lo + self.scale * jax.nn.softplus(u)
+
+    def inverse(self, p):
+        y = (p - self.lo) / self.scale
+        return y + jnp.log(-jnp.expm1(-y))  # softplus^-1, stable for large y
+
+    def contains(self, p) -> bool:
+        return p > self.lo
+
+
+@dataclasses.dataclass(frozen=True)
+class Unbounded:
+    """No bound: ``p = scale u``."""
+
+    scale: float = 1.0
+
+    def forward(self, u):
+        return self.scale * u
+
+    def inverse(self, p):
+        return p / self.scale
+
+    def contains(self, p) -> bool:
+        return math.isfinite(p)
+
+
+def _transform(bound, start: float):
+    """The transform of a bound; tuples and ``None`` get the scale of ``start``.
+
+    Scaling by the starting value makes a unit step of every unconstrained
+    variable a relative change of its parameter of order one, so parameters
+    of very different sizes are equally well conditioned for the optimiser.
+    """
+    if bound is None:
+        return Unbounded(scale=abs(start) or 1.0)
+    if isinstance(bound, Interval | Positive | Unbounded):
+        return bound
+    if isinstance(bound, tuple) and len(bound) == 2:
+        lo, hi = bound
+        if hi is None or hi == math.inf:
+            return Positive(lo=float(lo), scale=abs(start - float(lo)) or 1.0)
+        return Interval(float(lo), float(hi))
+    raise InputError(
+        f"bound {bound!r}: give (lo, hi), (lo, None), jaxdem.Interval, jaxdem.Positive or None."
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class Calibration:
+    """Result of :func:`calibrate`.
+
+    Attributes:
+        params: fitted values by name.
+        std: one-sigma uncertainties from the Gauss-Newton covariance.
+        covariance: ``(n, n)`` in the order of ``names``.
+        names: parameter names.
+        loss_history: loss at every iteration (the start first).
+        param_history: ``(iterations + 1, n)`` parameters along the way.
+        residuals: ``(model - measured) / sigma`` at the optimum.
+        iterations: optimiser steps taken.
+        converged: whether the tolerance was met before ``max_iter``.
+        wall_s: wall time [s].
+    """
+
+    params: dict
+    std: dict
+    covariance: np.ndarray
+    names: tuple
+    loss_history: np.ndarray
+    param_history: np.ndarray
+    residuals: np.ndarray
+    iterations: int
+    converged: bool
+    wall_s: float
+
+    def relative_error(self, truth: Mapping[str, float]) -> dict:
+        """``|fitted - truth| / |truth|`` by name."""
+        return {k: abs(self.params[k] - float(v)) / abs(float(v)) for k, v in truth.items()}
+
+    def plot(self, ax=None):
+        """The loss history (log scale) on ``ax`` (a new figure by default)."""
+        import matplotlib.pyplot as plt
+
+        if ax is None:
+            _, ax = plt.subplots(figsize=(5, 3.5))
+        ax.semilogy(self.loss_history, "o-")
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("loss")
+        return ax
+
+    def __repr__(self) -> str:
+        rows = [f"  {k:>12s} = {self.params[k]:.6g} +/- {self.std[k]:.2g}" for k in self.names]
+        state = "converged" if self.converged else "not converged"
+        return (
+            f"Calibration({state} in {self.iterations} iterations, loss "
+            f"{self.loss_history[-1]:.3g}, {self.wall_s:.1f} s)\n" + "\n".join(rows)
+        )
+
+
+def calibrate(
+    model: Callable[[dict], jax.Array],
+    measured,
+    initial: Mapping[str, float],
+    *,
+    bounds: Mapping | None = None,
+    sigma=None,
+    optimizer: optax.GradientTransformation | None = None,
+    max_iter: int = 50,
+    rtol: float = 1e-7,
+    gtol: float = 1e-9,
+    atol: float | None = None,
+    callback: Callable[[int, dict, float], None] | None = None,
+    mode: str = "auto",
+) -> Calibration:
+    """Fit the parameters of ``model`` to ``measured`` by least squares.
+
+    Args:
+        model: ``model(params) -> prediction`` with ``params`` a dict of
+            scalars (the names of ``initial``) and a prediction of the shape
+            of ``measured``; it must be differentiable (build it from
+            :func:`jaxdem.advance` / :func:`jaxdem.trajectory` and
+            :func:`jaxdem.set_param`).
+        measured: the measurements.
+        initial: starting values by name (must lie inside the bounds).
+        bounds: per name, ``(lo, hi)``, ``(lo, None)``, an :class:`Interval`,
+            :class:`Positive` or ``None`` (unbounded); by default unbounded.
+        sigma: measurement uncertainty (scalar or like ``measured``); default
+            the RMS of ``measured``, i.e. relative residuals.
+        optimizer: an ``optax`` transformation; default ``optax.lbfgs()``.
+            Transformations that need the value (line searches) get it.
+        max_iter: most optimiser steps.
+        rtol: stop when the loss changes by less than ``rtol`` (relative)
+            and the parameters by less than ``rtol`` (relative) in a step.
+        gtol: stop when the gradient norm (unconstrained) is below ``gtol``.
+        atol: stop when the RMS residual (in units of ``sigma``) is below
+            ``atol``: the model matches the data; default ``100 eps`` of the
+            dtype (1.2e-5 in float32), below which rounding decides the loss.
+        callback: ``callback(iteration, params, loss)`` after every step.
+        mode: how the gradient is taken: ``"forward"`` (one forward-mode
+            pass with one tangent per parameter, memory independent of the
+            trajectory length), ``"reverse"`` (``jax.grad``; use
+            ``checkpoint=`` in the model for long runs) or ``"auto"``
+            (forward for up to 8 parameters, unless the model has a
+            reverse-only piece such as the adaptive rotation solvers of
+            aggregates, ``rotation="tsit5"``).
+    """
+    t0 = time.perf_counter()
+    names = tuple(initial)
+    if not names:
+        raise InputError("calibrate: give at least one parameter in initial.")
+    bounds = dict(bounds or {})
+    unknown = set(bounds) - set(names)
+    if unknown:
+        raise InputError(f"calibrate: bounds for {sorted(unknown)} which are not in initial.")
+    transforms = [_transform(bounds.get(k), float(initial[k])) for k in names]
+    for k, tr in zip(names, transforms, strict=True):
+        if not tr.contains(float(initial[k])):
+            raise InputError(f"calibrate: initial {k} = {initial[k]} lies outside its bounds {tr}.")
+    if mode not in ("auto", "forward", "reverse"):
+        raise InputError(f"calibrate: mode must be 'auto', 'forward' or 'reverse', got {mode!r}.")
+    if isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1:
+        raise InputError(f"calibrate: max_iter must be a positive integer, got {max_iter!r}.")
+    measured_np = np.asarray(measured, float)
+    if measured_np.size == 0 or not np.all(np.isfinite(measured_np)):
+        raise InputError(
+            "calibrate: measured contains NaN or inf (or is empty); give finite measurements."
+        )
+    if sigma is not None and not (
+        np.all(np.isfinite(np.asarray(sigma, float))) and np.all(np.asarray(sigma, float) > 0)
+    ):
+        raise InputError(f"calibrate: sigma must be > 0 and finite, got {sigma!r}.")
+    measured = jnp.asarray(measured)
+    sigma_given = sigma is not None
+    if sigma is None:
+        sigma = jnp.sqrt(jnp.mean(measured**2))
+        if not float(sigma) > 0:
+            sigma = jnp.asarray(1.0, measured.dtype)
+    sigma = jnp.broadcast_to(jnp.asarray(sigma, measured.dtype), measured.shape)
+    dtype = measured.dtype
+
+    def physical(u):
+        return {
+            k: tr.forward(u[i]) for i, (k, tr) in enumerate(zip(names, transforms, strict=True))
+        }
+
+    def residuals_of(p: dict):
+        pred = jnp.asarray(model(p))
+        if pred.shape != measured.shape:
+            raise InputError(
+                f"calibrate: model returned shape {pred.shape}, measured has {measured.shape}."
+            )
+        return (pred - measured) / sigma
+
+    def residuals_u(u):
+        return residuals_of(physical(u)).ravel()
+
+    def plain_loss(u):
+        r = residuals_u(u)
+        return 0.5 * jnp.sum(r**2)
+
+    pairs = zip(names, transforms, strict=True)
+    u = jnp.asarray([tr.inverse(float(initial[k])) for k, tr in pairs], dtype)
+    forward = mode == "forward" or (
+        mode == "auto" and len(names) <= FORWARD_MAX and _supports_forward(residuals_u, u)
+    )
+
+    if forward:
+        # dL/du = J^T r with the Jacobian J from one batched forward-mode pass
+        # (n tangents): for a few parameters this is cheaper to run and to compile
+        # than reverse mode, and needs no memory for the trajectory.
+        loss = jax.custom_vjp(plain_loss)
+
+        def loss_fwd(u):
+            r, jac = _value_and_jacfwd(residuals_u, u)
+            return 0.5 * jnp.sum(r**2), jac.T @ r
+
+        loss.defvjp(loss_fwd, lambda grad, ct: (ct * grad,))
+    else:
+        loss = plain_loss
+
+    opt = optimizer if optimizer is not None else optax.lbfgs()
+    atol = 100 * float(jnp.finfo(dtype).eps) if atol is None else float(atol)
+    m = int(measured.size)
+    opt_state = opt.init(u)
+    value_and_grad = optax.value_and_grad_from_state(loss)
+
+    def iterate(u, opt_state):
+        value, grad = value_and_grad(u, state=opt_state)
+        updates, opt_state = opt.update(grad, opt_state, u, value=value, grad=grad, value_fn=loss)
+        return optax.apply_updates(u, updates), opt_state, value, grad
+
+    # Give the initial state the types of an updated one (optax starts some leaves
+    # weakly typed), so the first step's compilation serves all the others.
+    shapes = jax.eval_shape(iterate, u, opt_state)[1]
+    opt_state = jax.tree.map(lambda x, s: jnp.asarray(x, s.dtype), opt_state, shapes)
+    iterate = jax.jit(iterate)
+
+    def as_floats(u):
+        return {k: float(v) for k, v in physical(u).items()}
+
+    losses, history = [], [as_floats(u)]
+    converged = False
+    it = 0
+    for it in range(1, max_iter + 1):
+        u_new, opt_state, value, grad = iterate(u, opt_state)
+        value = float(value)
+        if not np.isfinite(value) or not np.all(np.isfinite(np.asarray(u_new))):
+            raise FloatingPointError(
+                f"calibrate: the loss or parameters became non-finite at iteration {it} (from "
+                f"{history[-1]}); check the model at these values or tighten the bounds."
+            )
+        losses.append(value)
+        step = np.abs(np.asarray(u_new) - np.asarray(u))
+        u = u_new
+        history.append(as_floats(u))
+        if callback is not None:
+            callback(it, history[-1], value)
+        small_step = np.all(step <= rtol * np.maximum(np.abs(np.asarray(u)), 1.0))
+        flat = len(losses) > 1 and abs(losses[-2] - losses[-1]) <= rtol * max(losses[-2], 1e-300)
+        fits = np.sqrt(2.0 * value / m) <= atol
+        if fits or float(jnp.linalg.norm(grad)) <= gtol or (small_step and flat):
+            converged = True
+            break
+    p_opt = physical(u)
+    r = residuals_of(p_opt)
+    losses.append(float(0.5 * jnp.sum(r**2)))
+    cov = _gauss_newton_covariance(
+        residuals_of, p_opt, names, losses[-1], r.size, sigma_given=sigma_given, forward=forward
+    )
+    std = {k: float(np.sqrt(max(cov[i, i], 0.0))) for i, k in enumerate(names)}
+    return Calibration(
+        params={k: float(v) for k, v in p_opt.items()},
+        std=std,
+        covariance=cov,
+        names=names,
+        loss_history=np.asarray(losses),
+        param_history=np.asarray([[h[k] for k in names] for h in history]),
+        residuals=np.asarray(r),
+        iterations=it,
+        converged=converged,
+        wall_s=time.perf_counter() - t0,
+    )
+
+
+def _value_and_jacfwd(f, x):
+    """``f(x)`` and its Jacobian ``(m, n)`` from ``n`` batched JVPs."""
+    push = functools.partial(jax.jvp, f, (x,))
+    basis = jnp.eye(x.size, dtype=x.dtype)
+    y, jac = jax.vmap(lambda t: push((t,)), out_axes=(None, 1))(basis)
+    return y, jac
+
+
+def _supports_forward(f, x) -> bool:
+    """Whether ``f`` can be differentiated in forward mode (traced, not run).
+
+    Reverse-only pieces (a ``jax.custom_vjp``, e.g. diffrax's adjoint in the
+    adaptive rotation solvers ``"tsit5"``/``"dopri5"``) refuse ``jax.jvp``.
+    """
+    try:
+        jax.eval_shape(lambda x: _value_and_jacfwd(f, x), x)
+    except TypeError:  # JAX refuses jvp of a custom_vjp with a TypeError
+        return False  # (any other TypeError surfaces again in reverse mode)
+    return True
+
+
+def _gauss_newton_covariance(residuals_of, p_opt, names, loss, m, *, sigma_given, forward=True):
+    """``s^2 (J^T J)^-1`` with ``J = d r / d p`` at the optimum (pseudo-inverse if singular)."""
+    vec = jnp.stack([p_opt[k] for k in names])
+
+    def r_of(v):
+        return residuals_of({k: v[i] for i, k in enumerate(names)}).ravel()
+
+    jacobian = (lambda v: _value_and_jacfwd(r_of, v)[1]) if forward else jax.jacrev(r_of)
+    jac = jax.jit(jacobian)(vec)
+    jac = np.asarray(jac, np.float64)
+    h = jac.T @ jac
+    dof = m - len(names)
+    s2 = 2.0 * loss / dof if (not sigma_given and dof > 0) else 1.0
+    return s2 * np.linalg.pinv(h)
+
+
+def finite_difference_model(batched_model: Callable[[dict], jax.Array], rel_step: float = 0.1):
+    """A model whose derivative is a central difference of ``batched_model``.
+
+    For outcomes whose pathwise derivative is useless: means over an ensemble
+    of chaotic or stick-slip realizations (see :func:`jaxdem.repose_case`).
+    Each realization's outcome is a staircase in the parameters, so its
+    ``jax.grad`` is zero or huge; the ensemble mean is smooth only on scales
+    larger than its steps, and a difference over a finite step sees that.
+
+    Args:
+        batched_model: ``batched_model(params) -> (K, ...)`` for ``params``
+            a dict of ``(K,)`` arrays: K parameter sets evaluated in one call
+            (e.g. one :class:`jaxdem.Ensemble` of K x members).
+        rel_step: the step of parameter ``p_i`` is ``rel_step * |p_i|``
+            (``rel_step`` where ``p_i = 0``).
+
+    Returns:
+        ``model(params) -> (...)`` for a dict of scalars. Its JVP evaluates
+        ``batched_model`` once at ``2 n + 1`` parameter sets (``p`` and
+        ``p +- h_i e_i`` for the n parameters) and returns
+        ``sum_i t_i (f(p + h_i e_i) - f(p - h_i e_i)) / (2 h_i)``; reverse
+        mode transposes that linear map. Works with :func:`jaxdem.calibrate`
+        in either mode.
+    """
+    if not rel_step > 0:
+        raise InputError(f"finite_difference_model: rel_step must be > 0, got {rel_step!r}.")
+
+    def one(p: dict):
+        batch = {k: jnp.reshape(v, (1,)) for k, v in p.items()}
+        return batched_model(batch)[0]
+
+    model = jax.custom_jvp(one)
+
+    @model.defjvp
+    def _jvp(primals, tangents):
+        (p,), (t,) = primals, tangents
+        names = list(p)
+        n = len(names)
+        vec = jnp.stack([jnp.asarray(p[k]) for k in names])
+        h = rel_step * jnp.where(vec == 0, 1.0, jnp.abs(vec))
+        shifts = jnp.concatenate([jnp.zeros((1, n), vec.dtype), jnp.diag(h), -jnp.diag(h)])
+        points = vec[None, :] + shifts  # (2n + 1, n): p, p + h_i e_i, p - h_i e_i
+        out = batched_model({k: points[:, i] for i, k in enumerate(names)})
+        slopes = (out[1 : n + 1] - out[n + 1 :]) / h.reshape((n,) + (1,) * (out.ndim - 1))
+        tan = jnp.stack([jnp.asarray(t[k], vec.dtype) for k in names])
+        return out[0], jnp.tensordot(tan, slopes, axes=1) / 2
+
+    return model

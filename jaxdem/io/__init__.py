@@ -1,0 +1,3 @@
+"""Files: snapshot folders (``files``), checkpoints (``checkpoint``) and the
+output writers of a run (``output``).
+"""

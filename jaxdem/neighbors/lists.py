@@ -1,0 +1,463 @@
+"""Neighbour lists: a half pair list and a particle-wall list, with a Verlet skin.
+
+Layout (all capacities static, sentinel ``N`` for an empty entry):
+
+- ``idx`` ``(K, N)``: column ``p`` lists the neighbours ``j > p`` within
+  ``s_p + s_j + skin`` (each pair once, from its lower index).
+- ``lo``, ``hi`` ``(P,)``: the same pairs as a flat list (sorted by ``lo``);
+  the contact law runs over this list, so its cost scales with the number of
+  near pairs, not with ``K N``. Measured on XLA's CPU backend: evaluating
+  only the ~22k near pairs of the settled 6400-sphere box and scatter-adding
+  the results is several times faster than evaluating fixed ``(K, N)``
+  slots from both sides (benchmarks/README.md).
+- ``wall_p``, ``wall_w`` ``(Q,)``: particle-wall pairs within ``s_p + skin``
+  of the wall plane.
+
+Backends for the candidate search (chosen by name in :class:`NeighborConfig`):
+
+- ``"cell"`` (default): particles are binned into cubic cells of side
+  ``cell_size`` (>= the largest pair reach) keyed by a spatial hash of the
+  integer cell coordinates, so free space is unbounded; candidates come from
+  the 27 surrounding cells, each holding at most ``cell_capacity``
+  particles. In a periodic box the hash is the exact linear cell index.
+- ``"brute"``: all N^2 pairs; the reference for tests and tiny systems.
+- ``"jaxmd"``: ``jax_md.partition.neighbor_list`` (optional dependency).
+
+A build never drops a neighbour silently: when a cell, a particle's slots,
+the pair list or the wall list would overflow, the sticky ``overflow`` flag is
+set, and the driver grows the capacities and redoes the work
+(``Simulation.run``). Contact history is keyed by the pair and carried from
+the old lists to the new ones by :func:`remap_history`.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from .._errors import InputError
+from ..physics import vec as V
+from ..physics.contact import ContactHistory
+from ..physics.vec import V3
+
+__all__ = ["NeighborConfig", "NeighborList", "build", "needs_rebuild", "remap_history"]
+
+_HASH_PRIMES = (73856093, 19349663, 83492791)
+
+
+class NeighborConfig(eqx.Module):
+    """Static structure of the neighbour search.
+
+    Attributes:
+        capacity: slots per particle ``K`` (neighbours with a higher index).
+        pair_capacity: length ``P`` of the pair list.
+        wall_capacity: length ``Q`` of the particle-wall list.
+        skin: Verlet skin [m]; the list is rebuilt when a particle has moved
+            more than ``skin / 2`` since the last build (less one step's
+            travel, see :func:`needs_rebuild`).
+        cell_size: cell side [m], at least ``2 max(radius) + skin``.
+        cell_capacity: most particles per cell (``"cell"`` backend).
+        table_size: hash-table size, a power of two (``"cell"`` backend).
+        periodic_box: box side lengths for a periodic domain ``[0, L)^3``,
+            or ``None`` for free space.
+        backend: ``"cell"``, ``"brute"`` or ``"jaxmd"``.
+        n_large: the last ``n_large`` particles are much larger than the rest
+            (a boulder or an intruder in a bed of grains; ``"cell"`` backend):
+            the cells are sized for the others, and every particle is tested
+            against the large ones directly (``n_large`` extra candidates per
+            particle), instead of cells of twice the largest radius holding
+            hundreds of grains each. ``Simulation.create`` sets it.
+    """
+
+    capacity: int = eqx.field(static=True)
+    pair_capacity: int = eqx.field(static=True)
+    wall_capacity: int = eqx.field(static=True)
+    skin: float = eqx.field(static=True)
+    cell_size: float = eqx.field(static=True)
+    cell_capacity: int = eqx.field(static=True, default=16)
+    table_size: int = eqx.field(static=True, default=1 << 14)
+    periodic_box: tuple[float, float, float] | None = eqx.field(static=True, default=None)
+    backend: Literal["cell", "brute", "jaxmd"] = eqx.field(static=True, default="cell")
+    n_large: int = eqx.field(static=True, default=0)
+
+    def __check_init__(self):
+        if self.backend not in ("cell", "brute", "jaxmd"):
+            raise InputError(
+                f"unknown neighbour backend {self.backend!r}; choose 'cell', 'brute' or 'jaxmd'."
+            )
+        if self.periodic_box is not None:
+            small = [b for b in self.periodic_box if b < 3 * self.cell_size]
+            if small and self.backend == "cell":
+                raise InputError(
+                    f"periodic box {self.periodic_box} is smaller than 3 cells of "
+                    f"{self.cell_size:g} m along some axis; use backend='brute' or a larger box."
+                )
+
+    @property
+    def grid_shape(self) -> tuple[int, int, int]:
+        assert self.periodic_box is not None
+        return tuple(max(int(b // self.cell_size), 1) for b in self.periodic_box)
+
+
+class NeighborList(eqx.Module):
+    """The lists plus the bookkeeping of the skin criterion.
+
+    Attributes:
+        idx: ``(K, N)`` int32 neighbours with a higher index (``N``: empty).
+        lo, hi: ``(P,)`` int32 pair list (``lo < hi``; ``N``: empty entry).
+        wall_p, wall_w: ``(Q,)`` int32 particle and wall of each
+            particle-wall candidate (``N`` / ``0`` when empty).
+        ref_pos: ``(N, 3)`` particle positions at the last build.
+        ref_wall: ``(W, 3)`` wall reference points at the last build.
+        overflow: sticky flag: some build since the last reallocation lost
+            neighbours (results after it are invalid and must be redone).
+        n_builds: number of builds so far (int32).
+        max_count: largest per-particle count at the last build.
+        max_occupancy: largest number of particles in one cell at the last build.
+        n_pairs, n_wall_pairs: entries used in the pair and wall lists.
+    """
+
+    idx: Array
+    lo: Array
+    hi: Array
+    wall_p: Array
+    wall_w: Array
+    ref_pos: Array
+    ref_wall: Array
+    overflow: Array
+    n_builds: Array
+    max_count: Array
+    max_occupancy: Array
+    n_pairs: Array
+    n_wall_pairs: Array
+
+
+def displacement(a, b, cfg: NeighborConfig):
+    """``a - b`` (:class:`V3` or ``(3, ...)`` arrays), minimum image when periodic."""
+    return minimum_image(a - b, cfg)
+
+
+def minimum_image(d, cfg: NeighborConfig):
+    """The periodic image of the separation ``d`` nearest zero (``d`` itself if not periodic)."""
+    if cfg.periodic_box is None:
+        return d
+    if isinstance(d, V3):
+        box = cfg.periodic_box
+        return V3(*(c - L * jnp.round(c / L) for c, L in zip((d.x, d.y, d.z), box, strict=True)))
+    box = jnp.asarray(cfg.periodic_box, d.dtype).reshape((3,) + (1,) * (d.ndim - 1))
+    return d - box * jnp.round(d / box)
+
+
+def needs_rebuild(
+    pos: Array, wall_pos: Array, nbrs: NeighborList, cfg: NeighborConfig, reach=0.0
+) -> Array:
+    """True when a particle or a wall moved more than ``(skin - reach) / 2`` since the build.
+
+    ``reach`` [m] is how far ahead of touching a pair must already be listed:
+    the contact law acts from half a step's normal travel before contact
+    (``ContactModel.onset="resolved"``), so the step passes ``dt`` times the
+    largest particle speed plus the largest wall speed. Every pair (and
+    particle-wall pair) missing from the lists is then farther apart than that.
+    """
+    d = displacement(pos.T, nbrs.ref_pos.T, cfg)
+    limit = jnp.maximum(0.5 * (cfg.skin - reach), 0.0) ** 2
+    moved = jnp.max(jnp.sum(d * d, axis=0)) > limit
+    if wall_pos.shape[0]:
+        moved = moved | (jnp.max(jnp.sum((wall_pos - nbrs.ref_wall) ** 2, axis=1)) > limit)
+    return moved
+
+
+def _compact(cand, mask, n, capacity):
+    """Keep the masked candidates of each column in ``capacity`` slots (in order).
+
+    A cumulative count gives each kept candidate its slot; candidates beyond
+    the capacity are dropped here but counted, so the caller sees overflow.
+    """
+    count = jnp.sum(mask, axis=0)
+    slot = jnp.cumsum(mask, axis=0, dtype=jnp.int32) - 1
+    flat = jnp.where(mask & (slot < capacity), slot * n + jnp.arange(n)[None, :], capacity * n)
+    idx = (
+        jnp.full((capacity * n,), n, jnp.int32)
+        .at[flat.reshape(-1)]
+        .set(cand.reshape(-1).astype(jnp.int32), mode="drop")
+    )
+    return idx.reshape(capacity, n), jnp.max(count, initial=0)
+
+
+def large_tail(radius, most: int = 64) -> int:
+    """How many of the last particles are *large*: each more than twice the radius of
+    every particle before them (at most ``most``; 0 if none). Their pairs are found
+    directly, not through cells (:class:`NeighborConfig` ``n_large``)."""
+    r = np.asarray(radius, np.float64)
+    n = r.shape[0]
+    if n < 2:
+        return 0
+    tail_min = np.minimum.accumulate(r[::-1])[::-1]  # min of r[i:]
+    head_max = np.maximum.accumulate(r)  # max of r[:i + 1]
+    for k in range(min(most, n - 1), 0, -1):
+        if tail_min[n - k] > 2.0 * head_max[n - k - 1]:
+            return k
+    return 0
+
+
+def cell_reach(radius, cfg: NeighborConfig) -> float:
+    """The smallest cell side that finds every pair of the cell search: twice the
+    largest radius among the particles binned for pairs (the small ones), plus the skin."""
+    r = np.asarray(radius, np.float64)
+    r = r[: r.shape[0] - cfg.n_large] if cfg.n_large and cfg.backend == "cell" else r
+    return 2.0 * float(np.max(r, initial=0.0)) + cfg.skin
+
+
+def _pair_mask(pos_t, radius, body, cand, cfg, margin):
+    """Which candidates ``cand`` (C, N) are neighbours ``j > p`` of their column's particle."""
+    n = radius.shape[0]
+    safe = jnp.minimum(cand, n - 1)
+    p = V3(*(c[None, :] for c in pos_t))
+    d = displacement(V3(*(c[safe] for c in pos_t)), p, cfg)
+    reach = radius[None, :] + radius[safe] + margin
+    own = jnp.arange(n)[None, :]
+    return (cand < n) & (cand > own) & (body[safe] != body[None, :]) & (V.norm_sq(d) < reach**2)
+
+
+def _cell_keys(cells, cfg: NeighborConfig):
+    if cfg.periodic_box is not None:
+        g = jnp.asarray(cfg.grid_shape, cells.dtype).reshape((3,) + (1,) * (cells.ndim - 1))
+        c = jnp.mod(cells, g)
+        return (c[0] * g[1] + c[1]) * g[2] + c[2]
+    h = (cells[0] * _HASH_PRIMES[0]) ^ (cells[1] * _HASH_PRIMES[1]) ^ (cells[2] * _HASH_PRIMES[2])
+    return h & (cfg.table_size - 1)
+
+
+def _candidates_cell(pos_t, cfg: NeighborConfig):
+    """``(27 M, N)`` candidate indices and the largest cell occupancy."""
+    n = pos_t.shape[1]
+    if cfg.periodic_box is None:
+        side = jnp.asarray(cfg.cell_size, pos_t.dtype)
+    else:  # cells tile the box exactly: side L / floor(L / cell_size) >= cell_size
+        side = jnp.asarray(
+            [b / g for b, g in zip(cfg.periodic_box, cfg.grid_shape, strict=True)], pos_t.dtype
+        )[:, None]
+    cells = jnp.floor(pos_t / side).astype(jnp.int32)
+    keys = _cell_keys(cells, cfg)
+    order = jnp.argsort(keys)
+    offsets = jnp.stack(
+        jnp.meshgrid(*([jnp.arange(-1, 2, dtype=jnp.int32)] * 3), indexing="ij")
+    ).reshape(3, 27)
+    nkeys = _cell_keys(cells[:, None, :] + offsets[:, :, None], cfg)  # (27, N)
+    # Two offsets can share a key (hash collision, small periodic grid): visit once.
+    earlier = jnp.tril(jnp.ones((27, 27), bool), k=-1)
+    dup = jnp.any((nkeys[:, None, :] == nkeys[None, :, :]) & earlier[:, :, None], axis=1)
+    n_keys = cfg.table_size if cfg.periodic_box is None else int(np.prod(cfg.grid_shape))
+    counts = jnp.zeros((n_keys,), jnp.int32).at[keys].add(1)
+    starts = jnp.cumsum(counts) - counts  # first sorted position of each key
+    start = starts[nkeys]
+    stop = jnp.where(dup, start, start + counts[nkeys])
+    occupancy = jnp.max(stop - start)
+    slot = start[:, None, :] + jnp.arange(cfg.cell_capacity)[None, :, None]
+    cand = jnp.where(slot < stop[:, None, :], order[jnp.minimum(slot, n - 1)], n)
+    return cand.reshape(27 * cfg.cell_capacity, n), occupancy
+
+
+def _candidates_brute(n):
+    return jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], (n, n))
+
+
+def _flatten_pairs(idx, capacity):
+    """The valid slots of ``idx`` ``(K, N)`` as a flat ``(capacity,)`` list, ``p``-major.
+
+    Returns ``lo``, ``hi``, the pair index of every slot (``-1`` if empty) and
+    the number of pairs.
+    """
+    k, n = idx.shape
+    flat_hi = idx.T.reshape(-1)
+    flat_lo = jnp.repeat(jnp.arange(n, dtype=jnp.int32), k)
+    valid = flat_hi < n
+    rank = jnp.cumsum(valid) - 1
+    target = jnp.where(valid, rank, capacity)  # out of range: dropped
+    lo = jnp.full((capacity,), n, jnp.int32).at[target].set(flat_lo, mode="drop")
+    hi = jnp.full((capacity,), n, jnp.int32).at[target].set(flat_hi, mode="drop")
+    slot_pair = jnp.where(valid, rank, -1).reshape(n, k).T
+    return lo, hi, slot_pair.astype(jnp.int32), jnp.sum(valid)
+
+
+def _wall_candidates(pos, radius, wall_pos, wall_normal, cfg, margin):
+    """Particle-wall pairs within ``s_p + skin`` of the plane, sorted by (p, w)."""
+    n, w = pos.shape[0], wall_pos.shape[0]
+    q = cfg.wall_capacity
+    if w == 0:
+        empty = jnp.full((q,), n, jnp.int32)
+        return empty, jnp.zeros((q,), jnp.int32), jnp.asarray(0, jnp.int32)
+    dist = jnp.einsum("nk,wk->nw", pos, wall_normal) - jnp.sum(wall_pos * wall_normal, axis=1)
+    r = radius[:, None]
+    near = (dist < r + margin) & (dist > -r - margin)  # (N, W), p-major
+    flat = near.reshape(-1)
+    rank = jnp.cumsum(flat) - 1
+    target = jnp.where(flat, rank, q)
+    ps = jnp.repeat(jnp.arange(n, dtype=jnp.int32), w)
+    ws = jnp.tile(jnp.arange(w, dtype=jnp.int32), n)
+    wall_p = jnp.full((q,), n, jnp.int32).at[target].set(ps, mode="drop")
+    wall_w = jnp.zeros((q,), jnp.int32).at[target].set(ws, mode="drop")
+    return wall_p, wall_w, jnp.sum(flat).astype(jnp.int32)
+
+
+def build(
+    pos: Array,
+    radius: Array,
+    body: Array,
+    cfg: NeighborConfig,
+    wall_pos: Array | None = None,
+    wall_normal: Array | None = None,
+    n_builds=0,
+    reach=0.0,
+) -> NeighborList:
+    """Build the neighbour lists from scratch at positions ``pos`` ``(N, 3)``.
+
+    ``wall_pos`` and ``wall_normal`` ``(W, 3)`` are the walls' current points
+    and normals (none if omitted). ``reach`` [m] widens the lists beyond the
+    skin when one step's travel exceeds it (see :func:`needs_rebuild`).
+    """
+    n = pos.shape[0]
+    if wall_pos is None:
+        wall_pos = wall_normal = jnp.zeros((0, 3), pos.dtype)
+    pos_t = pos.T
+    if cfg.backend == "cell":
+        cand, occupancy = _candidates_cell(pos_t, cfg)
+        cell_overflow = occupancy > cfg.cell_capacity
+    elif cfg.backend == "brute":
+        cand, occupancy = _candidates_brute(n), jnp.asarray(n, jnp.int32)
+        cell_overflow = jnp.asarray(False)
+    else:
+        from .jaxmd import candidates_jaxmd
+
+        cand, occupancy, cell_overflow = candidates_jaxmd(pos, radius, cfg)
+    # Pairs within the skin, or within ``reach`` (one step's travel) if that is
+    # larger: the contact law acts from half a step's travel before contact.
+    margin = jnp.maximum(cfg.skin, reach)
+    mask = _pair_mask(pos_t, radius, body, cand, cfg, margin)
+    if cfg.n_large and cfg.backend == "cell":
+        # cells pair the small particles; every particle meets the large ones directly
+        first = n - cfg.n_large
+        mask = mask & (cand < first) & (jnp.arange(n)[None, :] < first)
+        large = jnp.arange(first, n, dtype=jnp.int32)[:, None]
+        extra = jnp.broadcast_to(large, (cfg.n_large, n))
+        cand = jnp.concatenate([cand, extra])
+        mask = jnp.concatenate([mask, _pair_mask(pos_t, radius, body, extra, cfg, margin)])
+    idx, max_count = _compact(cand, mask, n, cfg.capacity)
+    lo, hi, _, n_pairs = _flatten_pairs(idx, cfg.pair_capacity)
+    wall_p, wall_w, n_wall = _wall_candidates(pos, radius, wall_pos, wall_normal, cfg, margin)
+    overflow = (
+        cell_overflow
+        | (max_count > cfg.capacity)
+        | (n_pairs > cfg.pair_capacity)
+        | (n_wall > cfg.wall_capacity)
+    )
+    return NeighborList(
+        idx=idx,
+        lo=lo,
+        hi=hi,
+        wall_p=wall_p,
+        wall_w=wall_w,
+        ref_pos=pos,
+        ref_wall=wall_pos,
+        overflow=overflow,
+        n_builds=jnp.asarray(n_builds, jnp.int32) + 1,
+        max_count=max_count.astype(jnp.int32),
+        max_occupancy=jnp.asarray(occupancy, jnp.int32),
+        n_pairs=n_pairs.astype(jnp.int32),
+        n_wall_pairs=n_wall,
+    )
+
+
+def _gather_history(hist: ContactHistory, src, ok) -> ContactHistory:
+    """``hist[src]`` where ``ok``, else zero (pytree of 1-D leaves)."""
+    size = jax.tree.leaves(hist)[0].shape[0]
+    safe = jnp.clip(src, 0, max(size - 1, 0))
+    return jax.tree.map(lambda h: jnp.where(ok, h[safe], 0).astype(h.dtype), hist)
+
+
+def remap_history(
+    old: NeighborList, new: NeighborList, pairs: ContactHistory, walls: ContactHistory, n_walls: int
+):
+    """Carry each contact's history from the old lists to the new ones.
+
+    Keyed by the pair: a pair (or particle-wall contact) present in both lists
+    keeps its history bit for bit, a new one starts at zero. The lists may
+    have different capacities.
+    """
+    n = new.idx.shape[1]
+    _, _, old_slot_pair, _ = _flatten_pairs(old.idx, old.lo.shape[0])
+    # For each new slot (k, p): the old slot of p holding the same neighbour.
+    match = (new.idx[:, None, :] == old.idx[None, :, :]) & (new.idx[:, None, :] < n)
+    src_slot = jnp.sum(jnp.where(match, old_slot_pair[None, :, :] + 1, 0), axis=1) - 1
+    flat_src = src_slot.T.reshape(-1)
+    valid = new.idx.T.reshape(-1) < n
+    rank = jnp.cumsum(valid) - 1
+    p_cap = new.lo.shape[0]
+    src = (
+        jnp.full((p_cap,), -1, jnp.int32)
+        .at[jnp.where(valid, rank, p_cap)]
+        .set(flat_src.astype(jnp.int32), mode="drop")
+    )
+    new_pairs = _gather_history(pairs, src, src >= 0)
+    if n_walls == 0:
+        return new_pairs, _gather_history(walls, jnp.zeros_like(new.wall_p), new.wall_p < 0)
+    key_old = jnp.where(old.wall_p < n, old.wall_p * n_walls + old.wall_w, jnp.iinfo(jnp.int32).max)
+    key_new = new.wall_p * n_walls + new.wall_w
+    at = jnp.searchsorted(key_old, key_new)
+    hit = (jnp.take(key_old, jnp.minimum(at, key_old.shape[0] - 1)) == key_new) & (new.wall_p < n)
+    return new_pairs, _gather_history(walls, at, hit)
+
+
+def resize(nbrs: NeighborList, pairs: ContactHistory, walls: ContactHistory, cfg: NeighborConfig):
+    """Grow the lists to the capacities of ``cfg`` without losing any entry."""
+    k, n = nbrs.idx.shape
+
+    def grow(a, size, fill, axis=0):
+        pad = size - a.shape[axis]
+        if pad < 0:
+            raise InputError("resize only grows neighbour capacities")
+        widths = [(0, 0)] * a.ndim
+        widths[axis] = (0, pad)
+        return jnp.pad(a, widths, constant_values=fill)
+
+    p, q = cfg.pair_capacity, cfg.wall_capacity
+    nbrs = eqx.tree_at(
+        lambda s: (s.idx, s.lo, s.hi, s.wall_p, s.wall_w),
+        nbrs,
+        (
+            grow(nbrs.idx, cfg.capacity, n),
+            grow(nbrs.lo, p, n),
+            grow(nbrs.hi, p, n),
+            grow(nbrs.wall_p, q, n),
+            grow(nbrs.wall_w, q, 0),
+        ),
+    )
+    pairs = jax.tree.map(lambda h: grow(h, p, 0), pairs)
+    walls = jax.tree.map(lambda h: grow(h, q, 0), walls)
+    return nbrs, pairs, walls
+
+
+def empty(n: int, cfg: NeighborConfig, n_walls: int, dtype) -> NeighborList:
+    """Lists with every entry empty (shapes of ``cfg``), to be filled by :func:`build`."""
+    p, q = cfg.pair_capacity, cfg.wall_capacity
+    zero = jnp.asarray(0, jnp.int32)
+    return NeighborList(
+        idx=jnp.full((cfg.capacity, n), n, jnp.int32),
+        lo=jnp.full((p,), n, jnp.int32),
+        hi=jnp.full((p,), n, jnp.int32),
+        wall_p=jnp.full((q,), n, jnp.int32),
+        wall_w=jnp.zeros((q,), jnp.int32),
+        ref_pos=jnp.zeros((n, 3), dtype),
+        ref_wall=jnp.zeros((n_walls, 3), dtype),
+        overflow=jnp.asarray(False),
+        n_builds=zero,
+        max_count=zero,
+        max_occupancy=zero,
+        n_pairs=zero,
+        n_wall_pairs=zero,
+    )
