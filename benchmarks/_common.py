@@ -70,14 +70,15 @@ def _shared_candidates() -> list[Path]:
     if env:
         return [Path(env).expanduser()]
     root = repo_root()
-    return [d / "shared" for d in (root, *root.parents)]
+    # the copy in this repository (benchmarks/peers/boxfill), then a workshop folder
+    return [root / "benchmarks", *(d / "shared" for d in (root, *root.parents))]
 
 
 def shared_dir() -> Path:
-    """The shared folder: ``$JAXDEM_SHARED`` if set, else the nearest ``shared/``
-    found walking up from the repository root (``<root>/shared``, then the
-    checkout's sibling ``<root>/../shared``, and so on). A candidate holding
-    ``peers/`` wins over one that does not.
+    """The folder holding ``peers/boxfill/``: ``$JAXDEM_SHARED`` if set, else this
+    repository's ``benchmarks/`` (its copy of the peers' set-up and states), else
+    the nearest ``shared/`` found walking up from the repository root. A
+    candidate holding ``peers/`` wins over one that does not.
 
     Raises ``FileNotFoundError`` when there is none.
     """

@@ -59,7 +59,7 @@ def build_sim(case: str, dtype, spheres_per_body: int = 1, rotation: str = "spli
         walls=jd.box((0.0, 0.0, 0.0), (0.1, 0.1, 1.0), mat),
         gravity=(0.0, 0.0, -G),
         dt=DT,
-        skin=SKIN,
+        neighbors=jd.NeighborSearch(skin=SKIN),
         body_ids=bodies,
         rotation=rotation,
         dtype=dtype,

@@ -29,6 +29,7 @@ _EXPORTS = {
     # structure, state, step
     "NeighborConfig": "neighbors.lists",
     "NeighborList": "neighbors.lists",
+    "NeighborSearch": "neighbors.lists",
     "System": "engine.system",
     "Params": "engine.system",
     "State": "engine.state",
@@ -168,7 +169,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs
     from .io.checkpoint import load_simulation, save_simulation
     from .io.files import list_snapshots
     from .io.output import Output, resume
-    from .neighbors.lists import NeighborConfig, NeighborList
+    from .neighbors.lists import NeighborConfig, NeighborList, NeighborSearch
     from .physics.contact import ContactHistory, ContactModel
     from .physics.material import Material, contact_duration, damping_coefficient
     from .physics.walls import Walls, box, no_walls, plane

@@ -319,7 +319,8 @@ def _collision_set():
     mat = jd.Material(k_n=K_N, e_n=0.5, mu_s=0.5)
     return jd.Simulation.create(
         np.concatenate(members), R, density=RHO, velocities=vel, material=mat,
-        dt=COLLISION_DT, body_ids=ids, dtype=jnp.float64, neighbor_backend="brute",
+        dt=COLLISION_DT, body_ids=ids, dtype=jnp.float64,
+        neighbors=jd.NeighborSearch(backend="brute"),
     )  # fmt: skip
 
 

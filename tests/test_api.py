@@ -56,3 +56,44 @@ def test_every_public_name_is_in_the_api_reference():
     reference = (Path(__file__).parent.parent / "docs" / "reference.md").read_text()
     missing = [n for n in jd.__all__ if f"::: jaxdem.{n}\n" not in reference]
     assert not missing, f"add to docs/reference.md: {missing}"
+
+
+OLD_CREATE_KEYWORDS = {
+    # old keyword and value -> the object create builds from it
+    "friction": ("reset", "model", {"friction": "reset"}),
+    "rolling": (True, "model", {"rolling": True}),
+    "twisting": (True, "model", {"twisting": True}),
+    "clip_attractive": (True, "model", {"clip_attractive": True}),
+    "onset": ("step", "model", {"onset": "step"}),
+    "neighbor_backend": ("brute", "neighbors", {"backend": "brute"}),
+    "capacity": (12, "neighbors", {"capacity": 12}),
+    "skin": (3e-4, "neighbors", {"skin": 3e-4}),
+}
+
+
+def _two_spheres(**kwargs):
+    mat = jd.Material(k_n=1e3, e_n=0.5, mu_s=0.5, e_t=0.5)
+    pos = [[0.0, 0.0, 0.0], [2.1e-3, 0.0, 0.0]]
+    return jd.Simulation.create(pos, 1e-3, density=2500.0, material=mat, dt=1e-5, **kwargs)
+
+
+@pytest.mark.parametrize("old", sorted(OLD_CREATE_KEYWORDS))
+def test_old_create_keywords_still_work_and_warn(old):
+    """Each flattened keyword of earlier versions builds what its object builds, and warns
+    with the replacement spelled out."""
+    value, new, fields = OLD_CREATE_KEYWORDS[old]
+    cls = jd.ContactModel if new == "model" else jd.NeighborSearch
+    with pytest.warns(DeprecationWarning, match=rf"create\({old}=.*pass {new}=jd\.{cls.__name__}"):
+        legacy = _two_spheres(**{old: value})
+    current = _two_spheres(**{new: cls(**fields)})
+    assert legacy.system == current.system
+
+
+def test_create_refuses_an_object_and_its_old_keywords_together():
+    with pytest.raises(jd.InputError, match="both neighbors= and the old keywords skin="):
+        _two_spheres(neighbors=jd.NeighborSearch(), skin=1e-4)
+
+
+def test_create_refuses_an_unknown_keyword_as_python_does():
+    with pytest.raises(TypeError, match="unexpected keyword argument 'frition'"):
+        _two_spheres(frition="reset")

@@ -86,18 +86,38 @@ CASES = {
     "dt unstable": (lambda: create(dt=1e-2), "stability limit"),
     "gravity shape": (lambda: create(gravity=(0, -9.81)), "gravity must be a 3-vector"),
     "gravity nan": (lambda: create(gravity=(0, 0, np.nan)), "gravity contains NaN"),
-    "skin negative": (lambda: create(skin=-1e-3), "skin must be >= 0"),
-    "skin inf": (lambda: create(skin=np.inf), "skin must be finite"),
-    "capacity zero": (lambda: create(capacity=0), "capacity must be a positive integer"),
-    "capacity fraction": (lambda: create(capacity=2.5), "capacity must be a positive integer"),
+    "skin negative": (lambda: jd.NeighborSearch(skin=-1e-3), "skin must be >= 0"),
+    "skin text": (lambda: jd.NeighborSearch(skin="wide"), "skin must be >= 0"),
+    "skin inf": (lambda: create(neighbors=jd.NeighborSearch(skin=np.inf)), "skin must be finite"),
+    "capacity zero": (lambda: jd.NeighborSearch(capacity=0), "capacity must be a positive integer"),
+    "capacity fraction": (
+        lambda: jd.NeighborSearch(capacity=2.5),
+        "capacity must be a positive integer",
+    ),  # fmt: skip
+    "model type": (lambda: create(model="reset"), "model must be a jaxdem.ContactModel"),
+    "neighbors type": (
+        lambda: create(neighbors={"skin": 1e-3}),
+        "neighbors must be a jaxdem.NeighborSearch",
+    ),  # fmt: skip
+    "model and old keywords": (
+        lambda: create(model=jd.ContactModel(), friction="reset"),
+        r"both model= and the old keywords friction=; put them into model=jd.ContactModel",
+    ),  # fmt: skip
     "material type": (lambda: create(material={"k_n": 1.0}), "material must be a jaxdem.Material"),
     "walls type": (lambda: create(walls=[FLOOR]), "walls must be jaxdem.Walls"),
-    "friction name": (lambda: create(friction="sticky"), "friction='sticky'.*'cundall'"),
-    "onset name": (lambda: create(onset="late"), "unknown onset 'late'"),
+    "friction name": (
+        lambda: jd.ContactModel(friction="sticky"),
+        "unknown friction rule 'sticky'.*'cundall'",
+    ),  # fmt: skip
+    "friction name, old keyword": (
+        lambda: create(friction="sticky"),
+        "friction='sticky'.*unknown friction rule",
+    ),  # fmt: skip
+    "onset name": (lambda: jd.ContactModel(onset="late"), "unknown onset 'late'"),
     "rotation name": (lambda: create(rotation="euler"), "rotation='euler'.*'splitting'"),
     "backend name": (
-        lambda: create(neighbor_backend="octree"),
-        "neighbor_backend='octree'.*'cell'",
+        lambda: jd.NeighborSearch(backend="octree"),
+        "unknown neighbour backend 'octree'.*'cell'",
     ),  # fmt: skip
     "gravity method": (lambda: create(self_gravity="magic"), "self_gravity='magic'"),
     "self gravity type": (lambda: create(self_gravity=3), "self_gravity must be"),
@@ -111,7 +131,7 @@ CASES = {
         "aggregates .* periodic box",
     ),  # fmt: skip
     "rolling off but used": (
-        lambda: create(material=jd.Material(K_N, mu_r=0.1), rolling=False),
+        lambda: create(material=jd.Material(K_N, mu_r=0.1), model=jd.ContactModel(rolling=False)),
         "mu_r is nonzero but the rolling term is switched off",
     ),  # fmt: skip
     # Material

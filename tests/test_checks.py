@@ -25,7 +25,7 @@ def _pair(dt, e_n=0.5, v=1.0, dtype=None, gap=None):
     return jd.Simulation.create(
         [[-S - gap, 0.0, 0.0], [S + gap, 0.0, 0.0]], S, density=RHO,
         velocities=[[v / 2, 0, 0], [-v / 2, 0, 0]], material=mat, dt=dt, dtype=dtype,
-        neighbor_backend="brute",
+        neighbors=jd.NeighborSearch(backend="brute"),
     )  # fmt: skip
 
 
@@ -57,7 +57,7 @@ def test_critical_step_is_the_true_limit_of_the_step(x64):
     sim = jd.Simulation.create(
         [[0.0, 0.0, S - 0.8 * rest]], S, density=RHO, material=mat, gravity=(0, 0, -g),
         walls=jd.plane((0, 0, 0), (0, 0, 1), mat), dt=_tau(e_n) / 50,
-        neighbor_backend="brute",
+        neighbors=jd.NeighborSearch(backend="brute"),
     )  # fmt: skip
     fn = -2 * math.log(e_n) / math.sqrt(math.pi**2 + math.log(e_n) ** 2)
     limit = critical_omega_dt(fn / 2) / math.sqrt(K_N / MASS)

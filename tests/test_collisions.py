@@ -71,11 +71,9 @@ def _one_sphere(
         gravity=gravity,
         dt=dt,
         dtype=dtype,
-        friction=friction,
-        clip_attractive=clip,
-        rolling=True,  # sliders with zero caps where mu_r or mu_t is 0
-        twisting=True,
-        neighbor_backend="brute",
+        model=jd.ContactModel(friction=friction, clip_attractive=clip, rolling=True, twisting=True),
+        neighbors=jd.NeighborSearch(backend="brute"),
+        # sliders with zero caps where mu_r or mu_t is 0
     )
 
 
@@ -113,10 +111,10 @@ def _head_on(dtype, e_n, steps_per_tau, phase, onset="resolved"):
         material=mat,
         dt=dt,
         dtype=dtype,
-        rolling=True,  # zero caps (mu_r = mu_t = 0): the shared pair structure
-        twisting=True,
-        neighbor_backend="brute",
-        onset=onset,
+        model=jd.ContactModel(rolling=True, twisting=True, onset=onset),
+        neighbors=jd.NeighborSearch(
+            backend="brute"
+        ),  # zero caps (mu_r = mu_t = 0): the shared pair structure
     )
     m = _state_mass(sim)
     tau = float(jd.contact_duration(K_N, e_n, m[0] * m[1] / (m[0] + m[1])))
@@ -390,7 +388,7 @@ def _incline_sim(dtype, backend="brute"):
         gravity=(0.0, 0.0, -G),
         dt=2.5e-6,
         dtype=dtype,
-        neighbor_backend=backend,
+        neighbors=jd.NeighborSearch(backend=backend),
     )
     return rollout(sim, 2000)[0]  # settle under normal gravity
 

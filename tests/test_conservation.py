@@ -76,11 +76,9 @@ def make_sim(dtype, material, dt, seed=0, **kw):
         spins=spins,
         material=material,
         dt=dt,
-        skin=0.2 * R,
-        capacity=16,
+        model=jd.ContactModel(rolling=True, twisting=True),
+        neighbors=jd.NeighborSearch(skin=0.2 * R, capacity=16),
         dtype=dtype,
-        rolling=True,
-        twisting=True,
         **kw,
     )
     return with_fixed_capacities(sim, capacity=16, pair_capacity=400, wall_capacity=1)

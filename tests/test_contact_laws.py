@@ -380,10 +380,8 @@ def _pair_sim(dtype, r, radii, v, w, *, masses=None, mat=None, friction="cundall
         material=mat,
         dt=dt,
         dtype=dtype,
-        friction=friction,
-        rolling=True,
-        twisting=True,
-        neighbor_backend="brute",
+        model=jd.ContactModel(friction=friction, rolling=True, twisting=True),
+        neighbors=jd.NeighborSearch(backend="brute"),
     )
 
 
@@ -555,9 +553,8 @@ def _rolling_rate(dtype, r, radii, v, w, walls=None):
             walls=walls,
             dt=DT,
             dtype=dtype,
-            rolling=True,
-            twisting=True,
-            neighbor_backend="brute",
+            model=jd.ContactModel(rolling=True, twisting=True),
+            neighbors=jd.NeighborSearch(backend="brute"),
         )
     st = sim.state
     torque = np.asarray(st.inertia, np.float64)[:, None] * np.asarray(st.ang_acc, np.float64)

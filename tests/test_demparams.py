@@ -18,7 +18,7 @@ from jaxdem.fit.parameters import (
 )
 from jaxdem.physics.material import contact_duration, damping_coefficient
 
-# Box-fill benchmark (shared/peers/boxfill/README.md): r = 2.5 mm, rho = 2700 kg/m^3.
+# Box-fill benchmark (benchmarks/peers/boxfill/README.md): r = 2.5 mm, rho = 2700 kg/m^3.
 R = 0.0025
 RHO = 2700.0
 M = 4.0 / 3.0 * math.pi * R**3 * RHO

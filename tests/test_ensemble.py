@@ -119,7 +119,7 @@ def test_stack_rejects_members_of_different_structure():
         jd.Ensemble.stack([a, _lattice_sim(1, n=40)])
     b = jd.Simulation.create(
         np.asarray(a.state.pos), R, density=2500.0, material=MAT, walls=a.params.walls,
-        dt=2e-5, rolling=True,
+        dt=2e-5, model=jd.ContactModel(rolling=True),
     )  # fmt: skip
     with pytest.raises(ValueError, match="different System"):
         jd.Ensemble.stack([a, b])

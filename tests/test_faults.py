@@ -174,8 +174,9 @@ def test_advance_raises_on_overflow_and_on_nan_unless_told_not_to():
     pos = [[0.0, 0.0, 0.0], [2.1 * S, 0.0, 0.0], [4.2 * S, 0.0, 0.0]]  # gaps of 1 mm
     vel = [[1.0, 0, 0], [0.0, 0, 0], [-1.0, 0, 0]]
     tau = float(jd.contact_duration(K_N, 0.5, 0.5 * 4 / 3 * np.pi * RHO * S**3))
+    search = jd.NeighborSearch(skin=0.05 * S, backend="brute")
     sim = jd.Simulation.create(pos, S, density=RHO, velocities=vel, material=mat, dt=tau / 50,
-                               skin=0.05 * S, neighbor_backend="brute")  # fmt: skip
+                               neighbors=search)  # fmt: skip
     cfg = sim.system.neighbors
     import dataclasses
 

@@ -108,7 +108,7 @@ def _column(dtype, offset):
     floor = jd.plane(np.asarray(offset), (0, 0, 1), mat)
     return jd.Simulation.create(
         pos, S, density=RHO, material=mat, walls=floor, gravity=(0, 0, -G_MOON),
-        dt=2.5e-6, dtype=dtype, neighbor_backend="brute",
+        dt=2.5e-6, dtype=dtype, neighbors=jd.NeighborSearch(backend="brute"),
     )  # fmt: skip
 
 

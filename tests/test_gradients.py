@@ -120,7 +120,8 @@ def test_gradients_finite_at_contact_onset_and_at_rest(x64, friction):
     mat = jd.Material(k_n=1e3, e_n=0.5, e_t=0.5, mu_s=0.3, mu_r=0.1, mu_t=0.1)
     sim = jd.Simulation.create(
         [[0, 0, R], [3 * R, 0, R]], R, density=2500.0, material=mat,
-        walls=jd.plane((0, 0, 0), (0, 0, 1), mat), dt=1e-4, friction=friction,
+        walls=jd.plane((0, 0, 0), (0, 0, 1), mat), dt=1e-4,
+        model=jd.ContactModel(friction=friction),
         dtype=np.float64,
     )  # fmt: skip
 
@@ -166,7 +167,8 @@ def _rebound(e_n=0.7, onset="resolved"):
     dt = float(jd.contact_duration(k, e_n, m)) / 800.37
     sim = jd.Simulation.create(
         [[0, 0, r + 0.37 * dt]], r, density=rho, velocities=[[0, 0, -1.0]], material=mat,
-        walls=jd.plane((0, 0, 0), (0, 0, 1), mat), dt=dt, neighbor_backend="brute", onset=onset,
+        walls=jd.plane((0, 0, 0), (0, 0, 1), mat), dt=dt, model=jd.ContactModel(onset=onset),
+        neighbors=jd.NeighborSearch(backend="brute"),
     )  # fmt: skip
     return sim, 1300
 

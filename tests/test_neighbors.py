@@ -305,7 +305,9 @@ def _assert_same_collapse(tight, ample):
     assert_close_state(tight.state, ample.state, atol=1e-6)
 
 
-COLLAPSE = dict(density=RHO, material=material(k_n=1e5), dt=3e-5, skin=0.2 * R)
+COLLAPSE = dict(
+    density=RHO, material=material(k_n=1e5), dt=3e-5, neighbors=jd.NeighborSearch(skin=0.2 * R)
+)
 
 
 def _tight_and_ample(**tight):
@@ -359,9 +361,7 @@ def _free_space_sim(backend, offset_pair, offset_all):
         velocities=vel,
         material=material(e_n=0.5, mu_s=0.0),
         dt=2e-5,
-        skin=0.2 * R,
-        capacity=8,
-        neighbor_backend=backend,
+        neighbors=jd.NeighborSearch(skin=0.2 * R, capacity=8, backend=backend),
     )
 
 
@@ -399,8 +399,7 @@ def test_periodic_contact_across_face(backend):
         material=material(e_n=1.0, mu_s=0.0),
         dt=2e-5,
         periodic_box=box,
-        capacity=4,
-        neighbor_backend=backend,
+        neighbors=jd.NeighborSearch(capacity=4, backend=backend),
     )
     sim = sim.run(1500, chunk=500, progress=False)  # contact at 0.02 s, over by ~0.022 s
     v = np.asarray(sim.state.vel)
@@ -467,7 +466,7 @@ def _floor_sim(pos, vel, *, skin, floor=0.0, dt=2e-5, g=9.81):
         walls=jd.plane((0, 0, floor), (0, 0, 1), mat),
         gravity=(0, 0, -g),
         dt=dt,
-        skin=skin,
+        neighbors=jd.NeighborSearch(skin=skin),
     )
     # Fixed capacities (ample here), so runs of the same skin share one compilation.
     fixed = dataclasses.replace(

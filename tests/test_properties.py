@@ -176,7 +176,8 @@ def _collision_sim(r, m, v, w, mat):
     tau = float(jd.contact_duration(float(mat.k_n), e_n, mu))
     return jd.Simulation.create(
         pos, r, masses=m, velocities=v, spins=w, material=mat, dt=tau / 100,
-        neighbor_backend="brute", rolling=True, twisting=True,
+        model=jd.ContactModel(rolling=True, twisting=True),
+        neighbors=jd.NeighborSearch(backend="brute"),
     )  # fmt: skip
 
 

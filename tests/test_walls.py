@@ -115,8 +115,7 @@ def one_sphere_on(wall, pos, vel, *, gravity, dt, e_n=0.5, k_n=2e4):
         walls=walls,
         gravity=(0.0, 0.0, -gravity),
         dt=dt,
-        skin=0.2 * R,
-        capacity=2,
+        neighbors=jd.NeighborSearch(skin=0.2 * R, capacity=2),
     )
 
 
@@ -249,8 +248,7 @@ def _box_gas(lid_height):
         material=mat,
         walls=jd.box(BOX_LO, hi, mat, open_top=False),
         dt=2e-5,  # tau / 16 for a wall contact: plenty for a containment test
-        skin=0.2 * R,
-        capacity=8,
+        neighbors=jd.NeighborSearch(skin=0.2 * R, capacity=8),
     )
 
 

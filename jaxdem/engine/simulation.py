@@ -20,7 +20,7 @@ from .._errors import InputError, JaxdemWarning
 from ..gravity.field import G_SI, Gravity, PointMasses, build_gravity_plan, point_mass_accelerations
 from ..gravity.tree import needs_rebuild
 from ..neighbors import lists as nb
-from ..neighbors.lists import NeighborConfig
+from ..neighbors.lists import NeighborConfig, NeighborSearch
 from ..physics.bodies import bodies_from_members, contact_inertia, member_motion
 from ..physics.contact import ContactModel
 from ..physics.material import Material
@@ -287,6 +287,61 @@ def _vector(name: str, value) -> np.ndarray:
     return _finite(name, v)
 
 
+_MODEL_KEYWORDS = ("friction", "rolling", "twisting", "clip_attractive", "onset")
+_SEARCH_KEYWORDS = {"neighbor_backend": "backend", "skin": "skin", "capacity": "capacity"}
+
+
+def _model_and_search(model, neighbors, deprecated: dict):
+    """``(ContactModel, NeighborSearch)`` of ``create``'s arguments, old keywords included.
+
+    The flattened keywords of earlier versions build the same objects, with a
+    ``DeprecationWarning`` naming the replacement; giving both is refused.
+    """
+    known = {*_MODEL_KEYWORDS, *_SEARCH_KEYWORDS, "smooth_onset"}
+    unknown = sorted(set(deprecated) - known)
+    if unknown:
+        raise TypeError(f"Simulation.create() got an unexpected keyword argument {unknown[0]!r}")
+    if deprecated.pop("smooth_onset", None) is not None:
+        warnings.warn(
+            "Simulation.create(smooth_onset=...) is deprecated and has no effect: the default "
+            "contact law (onset='resolved') is continuous at contact onset and exit.",
+            DeprecationWarning,
+            stacklevel=3,
+        )
+    groups = (
+        ("model", model, ContactModel, {k: k for k in _MODEL_KEYWORDS}),
+        ("neighbors", neighbors, NeighborSearch, _SEARCH_KEYWORDS),
+    )
+    built = []
+    for name, given, cls, names in groups:
+        old = {names[k]: deprecated[k] for k in names if k in deprecated}
+        if old:
+            args = ", ".join(f"{k}={v!r}" for k, v in old.items())
+            keys = ", ".join(f"{k}=" for k in names if k in deprecated)
+            if given is not None:
+                raise InputError(
+                    f"Simulation.create got both {name}= and the old keywords {keys}; "
+                    f"put them into {name}=jd.{cls.__name__}({args})."
+                )
+            first = next(k for k in names if k in deprecated)
+            given = _build(first, deprecated[first], cls, **old)
+            warnings.warn(
+                f"Simulation.create({keys}...) is deprecated and will be removed in the next "
+                f"release; pass {name}=jd.{cls.__name__}({args}) instead.",
+                DeprecationWarning,
+                stacklevel=3,
+            )
+        if given is None:
+            given = cls()
+        if not isinstance(given, cls):
+            raise InputError(
+                f"{name} must be a jaxdem.{cls.__name__}, got {type(given).__name__}; build one "
+                f"with jd.{cls.__name__}(...)."
+            )
+        built.append(given)
+    return tuple(built)
+
+
 def _build(name: str, value, cls, **kwargs):
     """``cls(**kwargs)``, with its refusal of a bad choice reported under ``name``."""
     try:
@@ -333,42 +388,39 @@ class Simulation(eqx.Module):
         radii,
         *,
         material: Material,
+        dt: float,
         masses=None,
         density=None,
         velocities=None,
         spins=None,
+        body_ids=None,
         walls: Walls | None = None,
         gravity=(0.0, 0.0, 0.0),
-        dt: float,
-        skin: float | None = None,
-        periodic_box=None,
-        neighbor_backend: str = "cell",
-        capacity: int | None = None,
-        friction: str = "cundall",
-        rolling: bool | None = None,
-        twisting: bool | None = None,
-        clip_attractive: bool = False,
-        onset: str = "resolved",
-        smooth_onset: bool | None = None,
-        body_ids=None,
+        model: ContactModel | None = None,
+        neighbors: NeighborSearch | None = None,
         rotation: str = "splitting",
         self_gravity=None,
         G: float = G_SI,
         softening: float = 0.0,
         point_masses: PointMasses | None = None,
+        periodic_box=None,
         dtype=None,
+        **deprecated,
     ) -> Simulation:
         """Build a simulation of free spheres from arrays (SI units).
 
-        ``skin`` defaults to 20% of the largest radius (of the small ones when a
-        few particles much larger than the rest come last, which the neighbour
-        search then tests directly: ``NeighborConfig.n_large``). ``rolling`` and
-        ``twisting`` (default ``None``) follow the parameters wherever they
-        are known: on when any ``mu_r`` / ``mu_t`` is nonzero, also after
-        :func:`jaxdem.set_param`, and always under ``jax.grad`` or ``vmap``
-        (:func:`jaxdem.engine.system.resolved`); ``False`` switches a term off for
-        good. ``capacity`` (neighbour slots per particle) is sized
-        automatically with headroom and grows when it overflows.
+        The common case needs ``positions``, ``radii``, ``density`` (or
+        ``masses``), ``material`` and ``dt``, with ``walls`` and uniform
+        ``gravity`` as needed. Model choices come as the objects that hold
+        them: ``model=jd.ContactModel(...)`` (friction rule, rolling and
+        twisting terms, onset; default ``ContactModel()``: Cundall-Strack,
+        rolling and twisting following ``mu_r`` / ``mu_t``),
+        ``neighbors=jd.NeighborSearch(...)`` (backend, skin, initial capacity;
+        sized automatically by default and grown when they overflow) and
+        ``self_gravity=jd.Gravity(...)``. The keywords ``friction``,
+        ``rolling``, ``twisting``, ``clip_attractive``, ``onset``,
+        ``neighbor_backend``, ``capacity`` and ``skin`` of earlier versions
+        still work, with a ``DeprecationWarning`` that names the replacement.
 
         Everything is checked before anything is compiled: array shapes and
         values (:class:`jaxdem.InputError` names the argument), ``dt`` against
@@ -395,6 +447,7 @@ class Simulation(eqx.Module):
         """
         # 1. Everything is checked in NumPy and Python before any array is built
         # or anything compiled (the bad-input sweep in tests/test_bad_input.py).
+        model, neighbors = _model_and_search(model, neighbors, deprecated)
         arrays = particle_arrays(
             positions, radii, masses=masses, density=density, velocities=velocities,
             spins=spins, body_ids=body_ids, dtype=dtype,
@@ -419,30 +472,16 @@ class Simulation(eqx.Module):
         softening = _scalar("softening", softening, "a length in m, or 0")
         if not softening >= 0:
             raise InputError(f"softening must be >= 0 [m], got {softening}.")
-        if capacity is not None and (
-            isinstance(capacity, bool) or int(capacity) != capacity or capacity < 1
-        ):
-            raise InputError(f"capacity must be a positive integer (slots), got {capacity!r}.")
         if body_ids is not None and periodic_box is not None:
             raise InputError(
                 "aggregates (body_ids) in a periodic box are not supported yet; drop "
                 "periodic_box= or use free spheres."
             )
-        if smooth_onset is not None:
-            warnings.warn(
-                "smooth_onset is deprecated and has no effect: the default contact law "
-                "(onset='resolved') is continuous at contact onset and exit.",
-                DeprecationWarning,
-                stacklevel=2,
-            )
-        model = _build(
-            "friction", friction, ContactModel, friction=friction, rolling=rolling,
-            twisting=twisting, clip_attractive=clip_attractive, onset=onset,
-        )  # fmt: skip
         rotation = _build("rotation", rotation, RotationSolver, method=rotation)
         n = arrays.n
         # A few large particles last (an intruder, a boulder): cells sized for the rest.
-        n_large = nb.large_tail(arrays.radius) if neighbor_backend == "cell" else 0
+        backend, skin, capacity = neighbors.backend, neighbors.skin, neighbors.capacity
+        n_large = nb.large_tail(arrays.radius) if backend == "cell" else 0
         r_cell = float(np.max(arrays.radius[: n - n_large]))
         skin = 0.2 * r_cell if skin is None else _scalar("skin", skin, "a length in m")
         if not skin >= 0:
@@ -450,17 +489,17 @@ class Simulation(eqx.Module):
         box = None if periodic_box is None else _periodic_box(periodic_box)
         has_walls = walls is not None and walls.count > 0
         cfg = _build(
-            "neighbor_backend", neighbor_backend, NeighborConfig,
+            "neighbors", neighbors, NeighborConfig,
             capacity=int(capacity or 8), pair_capacity=max(4 * n, 64),
             wall_capacity=max(n, 16) if has_walls else 1, skin=skin,
             cell_size=2.0 * r_cell + skin, cell_capacity=8,
             table_size=1 << max(10, int(math.ceil(math.log2(8 * n)))),  # few collisions
-            periodic_box=box, backend=neighbor_backend, n_large=n_large,
+            periodic_box=box, backend=backend, n_large=n_large,
         )  # fmt: skip
         grav = _gravity_config(self_gravity, point_masses)
         wall_material = walls.material if has_walls else None
         for label, mat in (("material", material), ("walls", wall_material)):
-            if mat is not None and friction == "reset" and not uses_below_one(mat.e_t):
+            if mat is not None and model.friction == "reset" and not uses_below_one(mat.e_t):
                 warnings.warn(
                     "friction='reset' (pkdgrav's rule) slides with F_T = min(mu_s |F_N|, "
                     f"C_t |u_t|): with e_t = 1 ({label}) a sliding contact feels no friction "

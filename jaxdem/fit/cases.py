@@ -29,6 +29,8 @@ from .._errors import InputError
 from ..engine.ensemble import _CAPACITIES, Ensemble, set_param
 from ..engine.runner import trajectory
 from ..engine.simulation import Simulation
+from ..neighbors.lists import NeighborSearch
+from ..physics.contact import ContactModel
 from ..physics.material import Material
 from ..physics.walls import plane
 from .calibrate import calibrate, finite_difference_model
@@ -172,7 +174,7 @@ def runout_case(
     sim = Simulation.create(
         [[0.0, 0.0, radius - rest]], radius, density=2500.0, velocities=[[speed, 0.0, 0.0]],
         material=mat, walls=plane((0, 0, 0), (0, 0, 1), mat), gravity=(0, 0, -G), dt=dt,
-        rolling=True, neighbor_backend="brute", dtype=dtype,
+        model=ContactModel(rolling=True), neighbors=NeighborSearch(backend="brute"), dtype=dtype,
     )  # fmt: skip
     n_steps = int(round(duration / dt))
     every = n_steps // samples
@@ -277,7 +279,7 @@ def repose_case(
         return Simulation.create(
             _column(grain, grid, seed), radius, density=2500.0, material=mat,
             walls=plane((0, 0, 0), (0, 0, 1), mat), gravity=(0, 0, -G), dt=dt, body_ids=body_ids,
-            rotation="rk4", neighbor_backend="brute", dtype=dtype,
+            rotation="rk4", neighbors=NeighborSearch(backend="brute"), dtype=dtype,
         )  # fmt: skip
 
     def settled(ens, value):

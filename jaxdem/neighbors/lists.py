@@ -45,7 +45,9 @@ from ..physics import vec as V
 from ..physics.contact import ContactHistory
 from ..physics.vec import V3
 
-__all__ = ["NeighborConfig", "NeighborList", "build", "needs_rebuild", "remap_history"]
+__all__ = [
+    "NeighborConfig", "NeighborList", "NeighborSearch", "build", "needs_rebuild", "remap_history",
+]  # fmt: skip
 
 _HASH_PRIMES = (73856093, 19349663, 83492791)
 
@@ -102,6 +104,50 @@ class NeighborConfig(eqx.Module):
     def grid_shape(self) -> tuple[int, int, int]:
         assert self.periodic_box is not None
         return tuple(max(int(b // self.cell_size), 1) for b in self.periodic_box)
+
+
+class NeighborSearch(eqx.Module):
+    """How :meth:`jaxdem.Simulation.create` searches for neighbours (the user's choices).
+
+    ``Simulation.create(..., neighbors=jd.NeighborSearch(backend="brute"))``.
+    Everything else of the search (cell size, list lengths, hash table) is
+    derived from the particles and kept in the :class:`NeighborConfig` of
+    ``Simulation.system.neighbors``.
+
+    Attributes:
+        backend: ``"cell"`` (default; a spatial hash of cubic cells, free space
+            unbounded), ``"brute"`` (all N^2 pairs; tests and tiny systems) or
+            ``"jaxmd"`` (``jax_md.partition``, optional).
+        skin: Verlet skin [m]; ``None`` (default) is 20% of the largest radius
+            (of the small ones when a few much larger particles come last).
+        capacity: initial neighbour slots per particle; ``None`` (default) sizes
+            them from the first build with headroom. Either way the lists grow
+            when they overflow, and the chunk that overflowed is redone.
+    """
+
+    backend: Literal["cell", "brute", "jaxmd"] = eqx.field(static=True, default="cell")
+    skin: float | None = eqx.field(static=True, default=None)
+    capacity: int | None = eqx.field(static=True, default=None)
+
+    def __check_init__(self):
+        if self.backend not in ("cell", "brute", "jaxmd"):
+            raise InputError(
+                f"unknown neighbour backend {self.backend!r}; choose 'cell', 'brute' or 'jaxmd'."
+            )
+        if self.skin is not None and not _non_negative(self.skin):
+            raise InputError(f"NeighborSearch: skin must be >= 0 [m], got {self.skin!r}.")
+        cap = self.capacity
+        if cap is not None and (isinstance(cap, bool) or int(cap) != cap or cap < 1):
+            raise InputError(
+                f"NeighborSearch: capacity must be a positive integer (slots), got {cap!r}."
+            )
+
+
+def _non_negative(x) -> bool:
+    try:
+        return float(x) >= 0
+    except (TypeError, ValueError):
+        return False
 
 
 class NeighborList(eqx.Module):
