@@ -26,6 +26,8 @@ nav:
       - Rubble piles: notebooks/rubble_piles.ipynb
       - Brazil nut: notebooks/brazil_nut.ipynb
   - API reference: reference.md
+hooks:
+  - docs/hooks.py  # Sphinx roles in docstrings shown as plain code
 plugins:
   - search
   - mkdocs-jupyter:
