@@ -9,7 +9,7 @@ instead of from private modules (``tests/test_architecture.py`` checks).
 - :func:`compiled_chunk`: what :meth:`jaxdem.Simulation.run` executes per chunk.
 - :func:`scan_steps`: the steps with the parameters traced, as
   :func:`jaxdem.advance` runs them (pure; ``vmap`` and ``grad`` through it).
-- Force assembly (:mod:`jaxdem.engine.integrate`): ``accelerations``,
+- Force assembly (:mod:`jaxdem.engine.forces`): ``accelerations``,
   ``contact_forces``, ``gravity_field``; self-gravity alone:
   ``gravity_accelerations`` (:mod:`jaxdem.gravity.field`); the tree code as
   ``gravity_tree`` (:mod:`jaxdem.gravity.tree`: ``build_plan``, ``evaluate``

@@ -1,0 +1,181 @@
+"""Scaling: a periodic box of N spheres at 10^4, 10^5 and 10^6 (issue: performance, item 3).
+
+A cubic lattice of ``n^3`` spheres (radius 1 mm, spacing 2.2 radii, solid
+fraction 0.39) with a 5% jitter and random velocities of 0.1 m/s per
+component, no gravity, in a periodic box, so every size has the same
+density and collision rate and no wall. Each size runs in a process of its
+own (its peak memory is its own) and reports: the creation time
+(``Simulation.create``: checks, first neighbour build), the first chunk's
+time (compilation plus ``--chunk`` steps) and its compilation share, the
+cost per particle-step of ``Simulation.run``'s compiled chunk (median of
+``--repeats``), the cost of one neighbour rebuild, the rebuilds per step,
+and the peak resident memory in bytes per sphere (also above the memory of
+the JAX runtime itself, measured before any system is built). The last line also holds
+the exponent p of the cost of a step, ``~ N^p``, between the smallest and the
+largest size (1.0: linear; the issue's goal is p <= 1.02).
+
+    python benchmarks/scaling.py [--sizes 1e4,1e5,1e6] [--chunk 200] [--quick]
+
+``--quick``: sizes 2000 and 16000. One size alone: ``--one N``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from _common import base_argparser, device_kind, emit, peak_rss_mb
+
+R = 1e-3  # sphere radius [m]
+RHO = 2500.0  # density [kg/m^3]
+SPACING = 2.2 * R  # lattice spacing [m]
+SPEED = 0.1  # velocity scale [m/s]
+K_N = 1e4  # normal stiffness [N/m]: ~1% overlap at 0.1 m/s
+
+
+def build(n_side: int, dtype):
+    import numpy as np
+
+    import jaxdem as jd
+
+    rng = np.random.default_rng(0)
+    grid = np.stack(np.meshgrid(*[np.arange(n_side)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    pos = (grid + 0.5) * SPACING + rng.uniform(-0.05, 0.05, grid.shape) * R
+    vel = rng.normal(0.0, SPEED, grid.shape)
+    vel -= vel.mean(axis=0)
+    mat = jd.Material(k_n=K_N, e_n=0.5, mu_s=0.5)
+    mass = RHO * 4.0 / 3.0 * math.pi * R**3
+    dt = float(jd.contact_duration(K_N, 0.5, 0.5 * mass)) / 30.0
+    side = n_side * SPACING
+    return jd.Simulation.create(
+        pos, R, density=RHO, velocities=vel, material=mat, dt=dt,
+        periodic_box=(side, side, side), dtype=dtype,
+    )  # fmt: skip
+
+
+def one(n: int, chunk: int, repeats: int, dtype_name: str) -> dict:
+    """Measure one size in this process."""
+    import dataclasses
+
+    from _common import apply_dtype
+
+    dtype = apply_dtype(dtype_name)
+    import jax
+
+    from jaxdem.internal import build_neighbors, compiled_chunk, remap_history
+
+    jax.block_until_ready(jax.numpy.zeros(1) + 1)  # the runtime up, before any system
+    base = peak_rss_mb()
+    n_side = max(round(n ** (1 / 3)), 2)
+    t0 = time.perf_counter()
+    sim = build(n_side, dtype)
+    jax.block_until_ready(sim.state.pos)
+    create_s = time.perf_counter() - t0
+
+    def advance(s):
+        return dataclasses.replace(s, state=compiled_chunk(s, chunk)(s.state))
+
+    t0 = time.perf_counter()
+    sim = advance(sim)
+    jax.block_until_ready(sim.state.pos)
+    first_s = time.perf_counter() - t0
+    if bool(sim.state.nbrs.overflow):  # the driver would grow the lists and redo the chunk
+        sim = sim.rebuild_neighbors()
+        sim = advance(sim)
+    builds0 = int(sim.state.nbrs.n_builds)
+    walls = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        sim = advance(sim)
+        jax.block_until_ready(sim.state.pos)
+        walls.append(time.perf_counter() - t0)
+    if bool(sim.state.nbrs.overflow):
+        raise RuntimeError("neighbour overflow in the timed chunks: raise the headroom")
+    builds = int(sim.state.nbrs.n_builds) - builds0
+    chunk_s = statistics.median(walls)
+
+    st, pa, sy = sim.state, sim.params, sim.system
+
+    @jax.jit
+    def rebuild(state):
+        fresh = build_neighbors(
+            state.pos, state.radius, state.body, sy.neighbors,
+            pa.walls.position(state.time), pa.walls.normal,
+        )  # fmt: skip
+        return remap_history(
+            state.nbrs, fresh, state.contacts.pairs, state.contacts.walls, pa.walls.count
+        )
+
+    jax.block_until_ready(rebuild(st))
+    rb = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(rebuild(st))
+        rb.append(time.perf_counter() - t0)
+    n_real = st.n
+    rss = peak_rss_mb()
+    return {
+        "n_spheres": n_real,
+        "create_s": round(create_s, 2),
+        "first_chunk_s": round(first_s, 2),
+        "compile_s": round(max(first_s - chunk_s, 0.0), 2),
+        "chunk": chunk,
+        "us_per_particle_step": round(1e6 * chunk_s / chunk / n_real, 4),
+        "ms_per_rebuild": round(1e3 * statistics.median(rb), 2),
+        "rebuilds_per_step": round(builds / (repeats * chunk), 4),
+        "n_contacts": int(st.diagnostics.n_pair_contacts),
+        "neighbor_slots": sy.neighbors.capacity,
+        "peak_rss_mb": round(rss, 1),
+        "bytes_per_sphere": round(rss * 2**20 / n_real),
+        "runtime_rss_mb": round(base, 1),  # JAX and XLA before any system was built
+        "bytes_per_sphere_above_runtime": round((rss - base) * 2**20 / n_real),
+    }
+
+
+def main():
+    parser = base_argparser("scaling", __doc__)
+    parser.add_argument("--sizes", default=None, help="sphere counts (1e4,1e5,1e6; quick 2e3,16e3)")
+    parser.add_argument("--chunk", type=int, default=200, help="steps per compiled chunk (200)")
+    parser.add_argument("--one", type=float, default=None, help="measure one size here")
+    args = parser.parse_args()
+    if args.one is not None:
+        print(json.dumps(one(int(args.one), args.chunk, args.repeats, args.dtype)))
+        return
+    sizes = args.sizes or ("2e3,16e3" if args.quick else "1e4,1e5,1e6")
+    sizes = [int(float(s)) for s in sizes.split(",")]
+    rows = []
+    for n in sizes:
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--one", str(n), "--chunk",
+               str(args.chunk), "--repeats", str(args.repeats), "--dtype", args.dtype]  # fmt: skip
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            rows.append({"n_requested": n, "error": proc.stderr.strip().splitlines()[-1:]})
+            print(f"N={n}: failed: {rows[-1]['error']}", flush=True)
+            continue
+        row = json.loads(proc.stdout.strip().splitlines()[-1])
+        rows.append(row)
+        print(f"N={row['n_spheres']:>8d}  {row['us_per_particle_step']:.4f} us/particle-step  "
+              f"compile {row['compile_s']:.1f} s  create {row['create_s']:.1f} s  "
+              f"rebuild {row['ms_per_rebuild']:.1f} ms  {row['bytes_per_sphere']} B/sphere "
+              f"({row['bytes_per_sphere_above_runtime']} above the runtime)",
+              flush=True)  # fmt: skip
+    ok = [r for r in rows if "error" not in r]
+    exponent = None
+    if len(ok) >= 2:
+        a, b = ok[0], ok[-1]
+        exponent = 1.0 + math.log(b["us_per_particle_step"] / a["us_per_particle_step"]) / math.log(
+            b["n_spheres"] / a["n_spheres"]
+        )
+    emit({"bench": "scaling", "device": device_kind(), "dtype": args.dtype,
+          "sizes": rows, "cost_exponent": None if exponent is None else round(exponent, 3),
+          "cost_ratio_largest_to_smallest": None if len(ok) < 2 else round(
+              ok[-1]["us_per_particle_step"] / ok[0]["us_per_particle_step"], 3)})  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
