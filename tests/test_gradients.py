@@ -220,7 +220,7 @@ def test_rolling_follows_mu_r_set_after_creation(x64):
     sim = _rolling_ball()
     free, resisted = float(_distance(sim, 0.0, 2000)), float(_distance(sim, 0.1, 2000))
     assert resisted < free - 1e-4, (free, resisted)  # observed 8.00 mm against 7.72 mm
-    off = _rolling_ball(rolling=False)
+    off = _rolling_ball(model=jd.ContactModel(rolling=False))
     with_mu_r = jd.Simulation(off.state, jd.set_param(off.params, "mu_r", 0.1), off.system)
     with pytest.raises(jd.InputError, match="rolling term is switched off"):
         jd.advance(with_mu_r, 10)
