@@ -483,9 +483,8 @@ class Simulation(eqx.Module):
         backend, skin, capacity = neighbors.backend, neighbors.skin, neighbors.capacity
         n_large = nb.large_tail(arrays.radius) if backend == "cell" else 0
         r_cell = float(np.max(arrays.radius[: n - n_large]))
+        # NeighborSearch refused a negative skin; _scalar refuses inf and NaN
         skin = 0.2 * r_cell if skin is None else _scalar("skin", skin, "a length in m")
-        if not skin >= 0:
-            raise InputError(f"skin must be >= 0 [m], got {skin}.")
         box = None if periodic_box is None else _periodic_box(periodic_box)
         has_walls = walls is not None and walls.count > 0
         cfg = _build(

@@ -88,10 +88,7 @@ class NeighborConfig(eqx.Module):
     n_large: int = eqx.field(static=True, default=0)
 
     def __check_init__(self):
-        if self.backend not in ("cell", "brute", "jaxmd"):
-            raise InputError(
-                f"unknown neighbour backend {self.backend!r}; choose 'cell', 'brute' or 'jaxmd'."
-            )
+        _check_backend(self.backend)
         if self.periodic_box is not None:
             small = [b for b in self.periodic_box if b < 3 * self.cell_size]
             if small and self.backend == "cell":
@@ -130,10 +127,7 @@ class NeighborSearch(eqx.Module):
     capacity: int | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
-        if self.backend not in ("cell", "brute", "jaxmd"):
-            raise InputError(
-                f"unknown neighbour backend {self.backend!r}; choose 'cell', 'brute' or 'jaxmd'."
-            )
+        _check_backend(self.backend)
         if self.skin is not None and not _non_negative(self.skin):
             raise InputError(f"NeighborSearch: skin must be >= 0 [m], got {self.skin!r}.")
         cap = self.capacity
@@ -141,6 +135,13 @@ class NeighborSearch(eqx.Module):
             raise InputError(
                 f"NeighborSearch: capacity must be a positive integer (slots), got {cap!r}."
             )
+
+
+def _check_backend(backend) -> None:
+    if backend not in ("cell", "brute", "jaxmd"):
+        raise InputError(
+            f"unknown neighbour backend {backend!r}; choose 'cell', 'brute' or 'jaxmd'."
+        )
 
 
 def _non_negative(x) -> bool:
