@@ -129,7 +129,9 @@ def test_stack_rejects_members_of_different_structure():
 
 @pytest.mark.slow  # about a minute on a cold compilation cache
 def test_grad_of_ensemble_equals_per_member_grads(x64):
-    """grad(vmap(f)) == vmap(grad(f)), through the ensemble's one-cond rebuild."""
+    """The gradient through an Ensemble (one vmapped program, one-cond rebuild) equals
+    each member's own gradient. (jax.vmap of jax.grad commuting with jax.grad of
+    jax.vmap is JAX's property, not jaxdem's: not compiled again here.)"""
     sim = _lattice_sim(0, np.float64, n=16)
     e_n = jnp.array([0.3, 0.6, 0.9])
 
@@ -141,14 +143,11 @@ def test_grad_of_ensemble_equals_per_member_grads(x64):
         ens = jd.Ensemble.replicate(sim, e_n=es)
         return jnp.sum(ens.advance(4000).state.pos[..., 2], axis=1)
 
-    per_member = jax.vmap(jax.grad(member_outcome))(e_n)
     batched = jax.grad(lambda es: jnp.sum(ensemble_outcome(es)))(e_n)
-    vmapped = jax.grad(lambda es: jnp.sum(jax.vmap(member_outcome)(es)))(e_n)
-    one_by_one = np.array([float(jax.grad(member_outcome)(e)) for e in e_n])
+    member_grad = jax.jit(jax.grad(member_outcome))  # one compilation for the three
+    one_by_one = np.array([float(member_grad(e)) for e in e_n])
     assert np.all(one_by_one != 0)
-    np.testing.assert_allclose(per_member, one_by_one, rtol=1e-10)
     np.testing.assert_allclose(batched, one_by_one, rtol=1e-10)
-    np.testing.assert_allclose(vmapped, one_by_one, rtol=1e-10)
 
 
 SHARDED = textwrap.dedent(
