@@ -218,3 +218,45 @@ def test_base_argparser():
     assert (a.quick, a.dtype, a.repeats) == (True, "float64", 2)
     with pytest.raises(SystemExit):
         p.parse_args(["--dtype", "float16"])
+
+
+def _load_brazil_nut():
+    sys.path.insert(0, str(_PATH.parent))
+    try:
+        spec = importlib.util.spec_from_file_location(
+            "_jaxdem_bench_bn", _PATH.parent / "brazil_nut.py"
+        )
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+    finally:
+        sys.path.remove(str(_PATH.parent))
+
+
+def test_shaken_bed_box_stl_is_an_open_box():
+    """Five faces of two triangles each: the floor z = 0 and four sides; no lid."""
+    text = _load_brazil_nut()._box_stl(0.03, 0.1)
+    v = np.array([[float(x) for x in line.split()[1:]] for line in text.splitlines()
+                  if line.startswith("vertex")])  # fmt: skip
+    assert text.count("facet normal") == 10 and v.shape == (30, 3)
+    assert v.min() == 0.0 and v[:, :2].max() == 0.03 and v[:, 2].max() == 0.1
+    tris = v.reshape(10, 3, 3)
+    assert sum(np.all(t[:, 2] == 0.0) for t in tris) == 2  # the floor
+    assert not any(np.all(t[:, 2] == 0.1) for t in tris)  # open top
+
+
+@pytest.mark.skipif(shutil.which("liggghts") is None, reason="LIGGGHTS is not installed")
+def test_liggghts_shakes_a_small_bed_and_keeps_it():
+    import jaxdem as jd
+
+    bn = _load_brazil_nut()
+    g = np.stack(np.meshgrid(*[np.arange(3)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    mat = jd.Material(k_n=2e3, mu_s=1.0)
+    sim = jd.Simulation.create(
+        0.004 + 0.0055 * g, 0.0025, density=2700.0, material=mat, gravity=(0, 0, -9.8),
+        walls=jd.box((0, 0, 0), (0.03, 0.03, 1.0), mat, open_top=True), dt=2e-6,
+    )  # fmt: skip
+    settings = {"k_n": 2e3, "dt": 2e-6, "amplitude": 0.01, "omega": 54.2}
+    out = bn.liggghts_shaken(sim, settings, 2000, 0.03)
+    assert out["n_spheres"] == out["atoms_at_end"] == 27 and out["steps"] == 2000
+    assert out["us_per_particle_step"] > 0
