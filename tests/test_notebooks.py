@@ -33,18 +33,6 @@ PARAMS = [
 ]
 
 
-def with_compilation_cache(nb):
-    """``nb`` with a first cell that turns on the suite's persistent compilation cache.
-
-    The notebooks build the systems the tests build (the calibration cases, the
-    rubble piles), and a kernel that shares the suite's cache loads those programs
-    instead of compiling them again.
-    """
-    cell = "from jaxdem._cli import enable_compilation_cache\nenable_compilation_cache()"
-    nb.cells.insert(0, nbformat.v4.new_code_cell(cell))
-    return nb
-
-
 def with_small_sizes(nb, overrides: str):
     """``nb`` with a cell of ``overrides`` after its ``parameters`` cell."""
     tagged = [i for i, c in enumerate(nb.cells) if "parameters" in c.metadata.get("tags", [])]
@@ -65,7 +53,6 @@ def test_notebook_runs(path, tmp_path):
     nb = nbformat.read(path, as_version=4)
     if path.name in SMALL:
         nb = with_small_sizes(nb, SMALL[path.name])
-    nb = with_compilation_cache(nb)
     client = nbclient.NotebookClient(
         nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}
     )
