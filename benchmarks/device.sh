@@ -24,8 +24,8 @@ run() {  # name, time limit [s] (they add up to 7.5 min), then the benchmark's c
 }
 if [ -n "$QUICK" ]; then SIZES=2e3,16e3; else SIZES=1e4,1e5,1e6; fi
 run box_fill 60 box_fill.py --repeats 3
-run scaling 150 scaling.py --sizes "$SIZES" --repeats 3
+run scaling 100 scaling.py --sizes "$SIZES" --repeats 3
 run collapse 90 collapse.py
-run ensemble 90 ensemble.py
+run ensemble 140 ensemble.py
 run gravity 60 gravity.py --method fast
 echo "JSON lines in $OUT/device.jsonl"
