@@ -138,8 +138,8 @@ def liggghts_shaken(sim, settings, steps, box):
     }  # fmt: skip
     with tempfile.TemporaryDirectory(prefix="jaxdem_shaken_") as tmp:
         tmp = Path(tmp)
-        for name in ("in.shaken", "cpustamp.sh"):
-            shutil.copy(PEER / name, tmp / name)
+        shutil.copy(PEER / "in.shaken", tmp / "in.shaken")
+        shutil.copy(PEER.parent / "boxfill" / "liggghts" / "cpustamp.sh", tmp / "cpustamp.sh")
         (tmp / "cpustamp.sh").chmod(0o755)
         (tmp / "bed.data").write_text(data)
         (tmp / "box.stl").write_text(_box_stl(box, top))
