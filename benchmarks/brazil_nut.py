@@ -107,6 +107,8 @@ def liggghts_shaken(sim, settings, steps, box):
     """
     import numpy as np
 
+    from jaxdem.scenarios.brazil_nut import GRAVEL
+
     if shutil.which("liggghts") is None:
         return "absent"
     st = sim.state
@@ -116,8 +118,8 @@ def liggghts_shaken(sim, settings, steps, box):
     density = float(np.median(mass / (4.0 / 3.0 * math.pi * radius**3)))
     k_n = float(settings["k_n"])
     m_grain = float(np.median(mass))
-    e_n = 0.55  # GRAVEL["e_n"] of the scenario
-    zeta = -math.log(e_n) / math.sqrt(math.pi**2 + math.log(e_n) ** 2)
+    log_e = math.log(GRAVEL["e_n"])
+    zeta = -log_e / math.sqrt(math.pi**2 + log_e**2)
     top = float(pos[:, 2].max()) + 0.05
     margin = 2.0 * float(radius.max())
     lo, hi = -margin, box + margin
@@ -132,7 +134,8 @@ def liggghts_shaken(sim, settings, steps, box):
     )
     var = {
         "kn": k_n, "kt": 2.0 / 7.0 * k_n, "gamman": 2 * zeta * math.sqrt(k_n / (0.5 * m_grain)),
-        "mu": 1.0, "mur": 1.0, "dt": float(settings["dt"]), "amp": settings["amplitude"],
+        "mu": GRAVEL["mu_s"], "mur": GRAVEL["mu_r"], "dt": float(settings["dt"]),
+        "amp": settings["amplitude"],
         "period": 2.0 * math.pi / settings["omega"],
         "skin": float(sim.system.neighbors.skin), "nsteps": int(steps),
     }  # fmt: skip
