@@ -14,11 +14,16 @@ import pytest
 _PATH = Path(__file__).resolve().parent.parent / "benchmarks" / "_common.py"
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location("_jaxdem_bench_common", _PATH)
+def _load(path=_PATH, name="_jaxdem_bench_common"):
+    """The benchmark module at ``path`` (its folder on sys.path while it imports ``_common``)."""
+    spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
+    sys.path.insert(0, str(path.parent))
+    try:
+        spec.loader.exec_module(mod)
+    finally:
+        sys.path.remove(str(path.parent))
     return mod
 
 
@@ -221,16 +226,7 @@ def test_base_argparser():
 
 
 def _load_brazil_nut():
-    sys.path.insert(0, str(_PATH.parent))
-    try:
-        spec = importlib.util.spec_from_file_location(
-            "_jaxdem_bench_bn", _PATH.parent / "brazil_nut.py"
-        )
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
-        return mod
-    finally:
-        sys.path.remove(str(_PATH.parent))
+    return _load(_PATH.parent / "brazil_nut.py", "_jaxdem_bench_bn")
 
 
 def test_shaken_bed_box_stl_is_an_open_box():
