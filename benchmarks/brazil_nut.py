@@ -107,7 +107,7 @@ def liggghts_shaken(sim, settings, steps, box):
     """
     import numpy as np
 
-    from jaxdem.scenarios.brazil_nut import GRAVEL
+    from jaxdem.internal import BRAZIL_NUT_GRAVEL as GRAVEL
 
     if shutil.which("liggghts") is None:
         return "absent"

@@ -21,7 +21,9 @@ instead of from private modules (``tests/test_architecture.py`` checks).
 - Neighbour lists (:mod:`jaxdem.neighbors.lists`): ``build_neighbors``,
   ``remap_history``.
 - Scenarios (:mod:`jaxdem.scenarios`): ``get_scenario``, ``BoxFill``,
-  ``Collapse``, and ``mean_and_stderr`` of the experiment tables.
+  ``Collapse``, ``mean_and_stderr`` of the experiment tables, and the
+  Brazil-nut bed's contact settings ``BRAZIL_NUT_GRAVEL``
+  (:data:`jaxdem.scenarios.brazil_nut.GRAVEL`).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from .physics.rigid import RotationSolver, quat_rotate, rotate_bodies
 from .scenarios._base import get_scenario
 from .scenarios._experiments import mean_and_stderr
 from .scenarios.box_fill import BoxFill
+from .scenarios.brazil_nut import GRAVEL as BRAZIL_NUT_GRAVEL
 from .scenarios.collapse import Collapse
 
 __all__ = [
@@ -57,6 +60,7 @@ __all__ = [
     "remap_history",
     "get_scenario",
     "BoxFill",
+    "BRAZIL_NUT_GRAVEL",
     "Collapse",
     "mean_and_stderr",
 ]
