@@ -9,12 +9,20 @@ M ``throughput_ratio`` = ensemble throughput / sequential throughput, plus
 the same ensemble stepped with a plain ``vmap`` (per-member rebuild becomes a
 select that rebuilds every member every step) as ``plain_vmap_ratio``.
 
+``--host-devices K`` splits the CPU into K XLA host devices
+(``--xla_force_host_platform_device_count``, set before jax starts) and
+shards each ensemble over them (``Ensemble.shard``), so that the members of
+each device step on their own thread; the sequential runs stay on one
+device. Sizes that K does not divide run unsharded.
+
     python benchmarks/ensemble.py [--quick] [--sizes 1,4,16,64] [--steps 400]
+        [--host-devices 2] [--no-plain]
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 
 from _common import apply_dtype, base_argparser, device_kind, emit, peak_rss_mb, time_fn
@@ -40,12 +48,23 @@ def main():
     parser.add_argument("--n", type=int, default=1000, help="spheres per member (1000)")
     parser.add_argument("--steps", type=int, default=None, help="timed steps (400; quick 100)")
     parser.add_argument("--settle", type=int, default=3000, help="steps before timing (3000)")
+    parser.add_argument(
+        "--host-devices", type=int, default=1, help="XLA CPU devices to shard over (1: none)"
+    )
+    parser.add_argument(
+        "--no-plain", action="store_true", help="skip the plain-vmap comparison (minutes)"
+    )
     args = parser.parse_args()
+    if args.host_devices > 1:
+        flag = f"--xla_force_host_platform_device_count={args.host_devices}"
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flag}".strip()
     dtype = apply_dtype(args.dtype)
     import jax
 
     import jaxdem as jd
 
+    if jax.device_count() != args.host_devices:
+        raise SystemExit(f"asked for {args.host_devices} host devices, jax has {jax.devices()}")
     sizes = [int(s) for s in (args.sizes or ("1,4" if args.quick else "1,4,16,64")).split(",")]
     steps = args.steps or (100 if args.quick else 400)
     repeats = 2 if args.quick else min(args.repeats, 3)
@@ -62,6 +81,9 @@ def main():
     plain_ratio = None
     for m in sizes:
         ens = jd.Ensemble.stack(sims_all[:m])
+        sharded = args.host_devices > 1 and m % args.host_devices == 0
+        if sharded:
+            ens = ens.shard()
         t = time_fn(lambda ens=ens: ens.advance(steps).state.pos, repeats=repeats)
         t0 = time.perf_counter()
         for s in sims_all[:m]:
@@ -70,6 +92,7 @@ def main():
         ps = m * args.n * steps
         row = {
             "m": m,
+            "sharded": sharded,
             "compile_s": round(t["compile_s"], 2),
             "ensemble_s": round(t["median_s"], 4),
             "sequential_s": round(seq, 4),
@@ -79,16 +102,16 @@ def main():
         }
         rows.append(row)
         print(row, flush=True)
-    m = sizes[-1]
-    ens = jd.Ensemble.stack(sims_all[:m])
-    plain = dataclasses.replace(
-        ens, system=dataclasses.replace(ens.system, ensemble_axis=None)
-    )  # jax.vmap without the ensemble-wide rebuild decision
-    from jaxdem.internal import scan_steps
+    if not args.no_plain:
+        ens = jd.Ensemble.stack(sims_all[: sizes[-1]])
+        plain = dataclasses.replace(
+            ens, system=dataclasses.replace(ens.system, ensemble_axis=None)
+        )  # jax.vmap without the ensemble-wide rebuild decision
+        from jaxdem.internal import scan_steps
 
-    plain_fn = jax.jit(jax.vmap(lambda s, p: scan_steps(s, p, plain.system, steps).pos))
-    t_plain = time_fn(lambda: plain_fn(plain.state, plain.params), repeats=repeats)["median_s"]
-    plain_ratio = t_plain / rows[-1]["ensemble_s"]
+        plain_fn = jax.jit(jax.vmap(lambda s, p: scan_steps(s, p, plain.system, steps).pos))
+        t_plain = time_fn(lambda: plain_fn(plain.state, plain.params), repeats=repeats)
+        plain_ratio = t_plain["median_s"] / rows[-1]["ensemble_s"]
     emit({
         "bench": "ensemble",
         "device": device_kind(),
@@ -96,6 +119,7 @@ def main():
         "n_spheres": args.n,
         "steps": steps,
         "sizes": sizes,
+        "host_devices": jax.device_count(),
         "setup_s": round(setup_s, 1),
         "single_run_s": round(seq_t, 4),
         "rows": rows,

@@ -43,6 +43,24 @@ def test_stage_keeps_a_shared_producer_out_of_its_consumers():
     assert text.count(" sine(") == 1, text
 
 
+def test_derivatives_are_staged_too():
+    """The tangent (forward mode) and cotangent (reverse mode) go behind a conditional.
+
+    Without it the derivative graph of a contact law fuses across the stages,
+    as the primal would (benchmarks/README.md: the gradient through 10^4 steps
+    took 4.47 s before, 2.93 s after).
+    """
+    x = jnp.ones(N)
+    conds = lambda f, *a: str(jax.make_jaxpr(f)(*a)).count("cond[")  # noqa: E731
+    jvp = lambda x, t: jax.jvp(lambda u: _law(u, x), (x,), (t,))  # noqa: E731
+    vjp = lambda x, c: jax.vjp(lambda u: _law(u, x), x)[1](c)  # noqa: E731
+    assert conds(jvp, x, x) == 2  # the primal's and the tangent's
+    assert conds(vjp, x, (x,) * 4) == 3  # primal, linearised tangent, its transpose
+    batch = jnp.ones((3, N))
+    assert conds(jax.vmap(jvp), batch, batch) == 2
+    assert conds(jax.vmap(vjp), batch, (batch,) * 4) == 3
+
+
 def test_small_values_pass_without_a_boundary():
     """Below MIN_ELEMENTS the conditional would cost more than the fusion it prevents."""
     small = jnp.ones(MIN_ELEMENTS - 1)

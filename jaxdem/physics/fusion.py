@@ -16,9 +16,11 @@ be something XLA cannot prove constant, or the conditional (and the
 boundary) would be folded away. Under ``vmap`` a plain cond would get a
 batched predicate and turn into a select, which fuses again: the batching
 rule (``jax.custom_batching.custom_vmap``) reads the predicate from the
-whole batch instead, so ensembles keep the boundary. Derivatives pass
-straight through (``jax.custom_jvp``: the tangent of the identity is the
-identity), in forward and reverse mode. Values of fewer than
+whole batch instead, so ensembles keep the boundary. Derivatives are the
+identity (``jax.custom_jvp``), and the tangents go behind the same kind of
+boundary, its predicate taken from the primal so that the conditional is
+linear and transposes: forward and reverse mode are staged like the step
+itself (under ``vmap`` the tangent's conditional becomes a select). Values of fewer than
 :data:`MIN_ELEMENTS` elements (single-particle set-ups) are passed through
 without a boundary: there the conditional costs more than it saves.
 """
@@ -74,6 +76,39 @@ def stage(tree):
     return _boundary(tree)
 
 
+@jax.custom_batching.custom_vmap
+def _batch_true(x):
+    return _always_true(x)
+
+
+@_batch_true.def_vmap
+def _batch_true_batched(axis_size, in_batched, x):
+    # one predicate for the whole batch, so the tangent's conditional stays a conditional
+    return _always_true(x), False
+
+
+def _stage_tangent(primal, tangent):
+    """``tangent`` behind the same boundary, so the derivative passes are staged too.
+
+    The predicate comes from the primal: the conditional is then linear in the
+    tangent and transposes for reverse mode. Without it the tangent and
+    cotangent graphs of a contact law fuse across the stages and recompute the
+    law per output, as the primal would (``benchmarks/README.md``, gradient).
+    Integer leaves (``float0`` tangents) pass through.
+    """
+    leaves, treedef = jax.tree.flatten(tangent)
+    floats = [i for i, x in enumerate(leaves) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    sub = [leaves[i] for i in floats]
+    if not sub or max(jnp.size(x) for x in sub) < MIN_ELEMENTS:
+        return tangent
+    # constant zeros, not zeros_like(t): the never-taken branch must be linear in t
+    zeros = lambda t: [jnp.zeros(x.shape, x.dtype) for x in t]  # noqa: E731
+    sub = lax.cond(_batch_true(lax.stop_gradient(primal)), lambda t: t, zeros, sub)
+    for i, x in zip(floats, sub, strict=True):
+        leaves[i] = x
+    return jax.tree.unflatten(treedef, leaves)
+
+
 @stage.defjvp
 def _stage_jvp(primals, tangents):
-    return stage(primals[0]), tangents[0]
+    return stage(primals[0]), _stage_tangent(primals[0], tangents[0])
