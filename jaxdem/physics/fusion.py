@@ -18,11 +18,12 @@ batched predicate and turn into a select, which fuses again: the batching
 rule (``jax.custom_batching.custom_vmap``) reads the predicate from the
 whole batch instead, so ensembles keep the boundary. Derivatives are the
 identity (``jax.custom_jvp``), and the tangents go behind the same kind of
-boundary, its predicate taken from the primal so that the conditional is
-linear and transposes: forward and reverse mode are staged like the step
-itself (under ``vmap`` the tangent's conditional becomes a select). Values of fewer than
+boundary, its predicate taken from the primal (one for the whole batch
+under ``vmap``) so that the conditional is linear and transposes: forward
+and reverse mode are staged like the step itself. Values of fewer than
 :data:`MIN_ELEMENTS` elements (single-particle set-ups) are passed through
-without a boundary: there the conditional costs more than it saves.
+without a boundary: there the conditional costs more than it saves; the
+tangents' size is judged per member.
 """
 
 from __future__ import annotations
