@@ -63,7 +63,7 @@ def main():
 
     import jaxdem as jd
 
-    if jax.device_count() != args.host_devices:
+    if args.host_devices > 1 and jax.device_count("cpu") != args.host_devices:
         raise SystemExit(f"asked for {args.host_devices} host devices, jax has {jax.devices()}")
     sizes = [int(s) for s in (args.sizes or ("1,4" if args.quick else "1,4,16,64")).split(",")]
     steps = args.steps or (100 if args.quick else 400)
@@ -119,7 +119,7 @@ def main():
         "n_spheres": args.n,
         "steps": steps,
         "sizes": sizes,
-        "host_devices": jax.device_count(),
+        "host_devices": args.host_devices,
         "setup_s": round(setup_s, 1),
         "single_run_s": round(seq_t, 4),
         "rows": rows,
