@@ -1,13 +1,18 @@
 """Ensemble throughput: M box fills of 1000 spheres in one compiled call.
 
 Builds M realizations of the ``box-fill`` scenario (1000 spheres, seeds
-0..M-1), lets them fall for a while so that contacts are at work, then times
-``Ensemble.advance`` (one ``vmap``-ed scan, one rebuild decision for all)
+0..M-1, all with member 0's parameters: the scenario sizes k_n and dt from
+each packing's speeds, 0.1% apart), lets them fall for a while so that
+contacts are at work (20000 steps: the lattice has fallen onto the floor;
+``pair_contacts_per_member`` says how many), then times ``Ensemble.advance`` in its default layout
+(``"packed"`` on a CPU: the members end to end on one particle axis) and in
+``layout="vmap"`` (one ``vmap``-ed scan, one rebuild decision for all)
 against M sequential ``jd.advance`` calls of the members, in the same
 process. Reports particle-steps per second for each M, and for the largest
-M ``throughput_ratio`` = ensemble throughput / sequential throughput, plus
-the same ensemble stepped with a plain ``vmap`` (per-member rebuild becomes a
-select that rebuilds every member every step) as ``plain_vmap_ratio``.
+M ``throughput_ratio`` = ensemble throughput / sequential throughput (and
+``vmap_throughput_ratio``), plus the ensemble stepped with a plain ``vmap``
+(per-member rebuild becomes a select that rebuilds every member every step)
+as ``plain_vmap_over_ensemble_time``, against the vmap layout.
 
 ``--host-devices K`` splits the CPU into K XLA host devices
 (``--xla_force_host_platform_device_count``, set before jax starts) and
@@ -25,6 +30,8 @@ import dataclasses
 import os
 import time
 
+import numpy as np
+
 from _common import apply_dtype, base_argparser, device_kind, emit, peak_rss_mb, time_fn
 
 
@@ -37,8 +44,9 @@ def members(m: int, n: int, dtype, settle: int):
     for seed in range(m):
         settings = scenario.settings(n=n, seed=seed)
         settings["dtype"] = dtype
-        sims.append(scenario.build(settings).run(settle, progress=False))
-    ens = jd.Ensemble.stack(sims)
+        sims.append(scenario.build(settings))
+    sims = [sims[0]] + [dataclasses.replace(s, params=sims[0].params) for s in sims[1:]]
+    ens = jd.Ensemble.stack(sims).run(settle, progress=False)
     return ens, [ens.member(i) for i in range(m)]
 
 
@@ -47,7 +55,12 @@ def main():
     parser.add_argument("--sizes", default=None, help="ensemble sizes (1,4,16,64; quick 1,4)")
     parser.add_argument("--n", type=int, default=1000, help="spheres per member (1000)")
     parser.add_argument("--steps", type=int, default=None, help="timed steps (400; quick 100)")
-    parser.add_argument("--settle", type=int, default=3000, help="steps before timing (3000)")
+    parser.add_argument(
+        "--settle",
+        type=int,
+        default=None,
+        help="steps before timing (20000: beds in contact; quick 1000)",
+    )
     parser.add_argument(
         "--host-devices", type=int, default=1, help="XLA CPU devices to shard over (1: none)"
     )
@@ -67,6 +80,7 @@ def main():
         raise SystemExit(f"asked for {args.host_devices} host devices, jax has {jax.devices()}")
     sizes = [int(s) for s in (args.sizes or ("1,4" if args.quick else "1,4,16,64")).split(",")]
     steps = args.steps or (100 if args.quick else 400)
+    args.settle = args.settle or (1000 if args.quick else 20000)
     repeats = 2 if args.quick else min(args.repeats, 3)
     rows = []
     t_setup = time.perf_counter()
@@ -85,6 +99,7 @@ def main():
         if sharded:
             ens = ens.shard()
         t = time_fn(lambda ens=ens: ens.advance(steps).state.pos, repeats=repeats)
+        tv = time_fn(lambda ens=ens: ens.advance(steps, layout="vmap").state.pos, repeats=repeats)
         t0 = time.perf_counter()
         for s in sims_all[:m]:
             jax.block_until_ready(single(s))
@@ -93,12 +108,15 @@ def main():
         row = {
             "m": m,
             "sharded": sharded,
+            "layout": ens.layout(),
             "compile_s": round(t["compile_s"], 2),
             "ensemble_s": round(t["median_s"], 4),
+            "vmap_s": round(tv["median_s"], 4),
             "sequential_s": round(seq, 4),
             "particle_steps_per_s": ps / t["median_s"],
             "sequential_particle_steps_per_s": ps / seq,
             "throughput_ratio": seq / t["median_s"],
+            "vmap_throughput_ratio": seq / tv["median_s"],
         }
         rows.append(row)
         print(row, flush=True)
@@ -111,7 +129,7 @@ def main():
 
         plain_fn = jax.jit(jax.vmap(lambda s, p: scan_steps(s, p, plain.system, steps).pos))
         t_plain = time_fn(lambda: plain_fn(plain.state, plain.params), repeats=repeats)
-        plain_ratio = t_plain["median_s"] / rows[-1]["ensemble_s"]
+        plain_ratio = t_plain["median_s"] / rows[-1]["vmap_s"]
     emit({
         "bench": "ensemble",
         "device": device_kind(),
@@ -124,7 +142,9 @@ def main():
         "single_run_s": round(seq_t, 4),
         "rows": rows,
         "throughput_ratio": rows[-1]["throughput_ratio"],
+        "vmap_throughput_ratio": rows[-1]["vmap_throughput_ratio"],
         "plain_vmap_over_ensemble_time": plain_ratio,
+        "pair_contacts_per_member": float(np.mean(ens_all.state.diagnostics.n_pair_contacts)),
         "capacity": cfg.capacity,
         "pair_capacity": cfg.pair_capacity,
         "peak_rss_mb": peak_rss_mb(),

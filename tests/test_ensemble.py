@@ -1,5 +1,6 @@
 """Ensembles: members equal single runs, one rebuild decision, shared reallocation, sharding."""
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -29,20 +30,106 @@ def _lattice_sim(seed, dtype=None, gravity=(0.0, 0.0, -9.81), n=48):
     )
 
 
-@pytest.mark.slow  # about a minute on a cold compilation cache
-def test_members_follow_their_single_runs(x64):
-    sims = [_lattice_sim(s, np.float64) for s in range(3)]
-    ens = jd.Ensemble.stack(sims).run(1500, progress=False)
-    for i, sim in enumerate(sims):
-        alone = jd.advance(sim.with_neighbor_config(ens.system.neighbors), 1500)
-        member = ens.member(i)
-        np.testing.assert_allclose(member.state.pos, alone.state.pos, rtol=0, atol=1e-13)
-        np.testing.assert_allclose(member.state.vel, alone.state.vel, rtol=0, atol=1e-11)
-        # The member rebuilt exactly when it needed to, not whenever another did.
-        assert int(member.state.nbrs.n_builds) + 1 == int(alone.state.nbrs.n_builds)
-    ke = ens.map(lambda s: s.state.kinetic_energy())
-    assert ke.shape == (3,)
-    np.testing.assert_allclose(ke[1], ens.member(1).state.kinetic_energy(), rtol=1e-12)
+def _shaken_aggregates(seed, dtype=np.float64):
+    """Dumbbells and free spheres with rolling and twisting friction on a shaken floor."""
+    mat = jd.Material(k_n=2e4, e_n=0.5, mu_s=0.4, mu_r=0.05, mu_t=0.05)
+    rng = np.random.default_rng(seed)
+    ij = np.stack(np.meshgrid(np.arange(4), np.arange(4), indexing="ij"), -1).reshape(-1, 2)
+    left = np.column_stack([0.01 + 0.02 * ij[:, 0], 0.01 + 0.012 * ij[:, 1], np.full(16, 0.0045)])
+    pairs = np.stack([left, left + [2 * R, 0, 0]], axis=1).reshape(-1, 3)  # 16 dumbbells
+    free = np.concatenate([left + [0.005, 0.0, dz] for dz in (0.0095, 0.019)])  # 32 spheres
+    pos = np.concatenate([pairs, free]) + rng.uniform(-5e-4, 5e-4, (64, 3))
+    body = np.concatenate([np.repeat(np.arange(16), 2), 16 + np.arange(32)])
+    walls = jd.box((0, 0, 0), (0.09, 0.055, 0.4), mat)
+    floor = np.asarray(walls.normal)[:, 2] > 0.5
+    walls = dataclasses.replace(
+        walls,
+        amplitude=np.where(floor[:, None], [0.0, 0.0, 1e-3], 0.0),
+        omega=np.where(floor, 60.0, 0.0),
+    )
+    return jd.Simulation.create(
+        pos, R, density=2500.0, velocities=rng.normal(0, 0.05, pos.shape), material=mat,
+        walls=walls, gravity=(0, 0, -9.81), dt=2e-5, body_ids=body, dtype=dtype,
+    )  # fmt: skip
+
+
+def test_packed_layout_steps_each_member_as_the_vmap_layout_does(x64):
+    """Aggregates, a moving wall, rolling and twisting friction: the members packed on
+    one particle axis follow the same trajectories, contacts and diagnostics."""
+    ens = jd.Ensemble.stack([_shaken_aggregates(s) for s in range(3)])
+    assert ens.layout() == ("packed" if jax.default_backend() == "cpu" else "vmap")
+    ens = ens.advance(1000, layout="vmap")  # into contact
+    a = ens.advance(1000, layout="vmap")
+    b = ens.advance(1000, layout="packed")
+    sa, sb = a.state, b.state
+    assert int(np.min(sa.diagnostics.n_pair_contacts)) >= 3  # contacts at work
+    assert int(np.min(sa.diagnostics.n_wall_contacts)) >= 3
+    np.testing.assert_allclose(sb.pos, sa.pos, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(sb.vel, sa.vel, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(sb.bodies.w_body, sa.bodies.w_body, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(sb.body, sa.body)
+    for name in ("n_pair_contacts", "n_wall_contacts", "max_overlap"):
+        np.testing.assert_allclose(
+            getattr(sb.diagnostics, name), getattr(sa.diagnostics, name), rtol=1e-12
+        )
+    # The contact history travels with its pair: same pairs, same springs, member by member.
+    for i in range(3):
+        ma, mb = a.member(i).state, b.member(i).state
+        key = lambda st: st.nbrs.lo.astype(np.int64) * 10**6 + st.nbrs.hi  # noqa: E731
+        common, ia, ib = np.intersect1d(key(ma), key(mb), return_indices=True)
+        common = common < (ma.pos.shape[0] * 10**6)
+        slip_a, slip_b = (np.asarray(m.contacts.pairs.slip.x) for m in (ma, mb))
+        np.testing.assert_allclose(slip_b[ib[common]], slip_a[ia[common]], rtol=0, atol=1e-15)
+        assert np.any(slip_a[ia[common]] != 0)
+        assert int(mb.nbrs.n_wall_pairs) == int(np.sum(np.asarray(mb.nbrs.wall_p) < 64))
+
+
+@pytest.mark.slow  # a minute on a cold compilation cache
+def test_packed_layout_reports_overflow_and_run_grows_the_lists(x64):
+    """An overflow in a packed run is reported on the members (the packed lists are
+    shared, so on all of them); Ensemble.run grows the lists and redoes the chunk."""
+    high = _lattice_sim(0, np.float64)
+    high = high.__class__(high.state.with_positions(high.state.pos + 0.2), high.params,
+                          high.system)  # fmt: skip
+    low = _lattice_sim(1, np.float64)
+    tight = dataclasses.replace(low.system.neighbors, capacity=2, pair_capacity=4)
+    ens = jd.Ensemble.stack([s.with_neighbor_config(tight) for s in (high, low)])
+    out = ens.advance(6000, layout="packed", throw=False)
+    assert bool(out.state.nbrs.overflow[1])
+    with pytest.raises(Exception, match="overflowed"):
+        ens.advance(6000, layout="packed")
+    grown = ens.run(6000, chunk=2000, progress=False, layout="packed")
+    assert not bool(np.any(grown.state.nbrs.overflow))
+    assert int(grown.member(1).state.nbrs.n_pairs) > 4
+    alone = jd.advance(low.with_neighbor_config(grown.system.neighbors), 6000)
+    np.testing.assert_allclose(grown.member(1).state.pos, alone.state.pos, rtol=0, atol=1e-13)
+
+
+def test_pack_then_unpack_gives_back_the_ensemble(x64):
+    """Lists, contact history and per-body arrays survive packing member for member."""
+    from jaxdem.engine import packing
+
+    ens = jd.Ensemble.stack([_shaken_aggregates(s) for s in range(3)]).advance(1000)
+    back = packing.unpack(packing.pack(ens.state), ens.state)
+    same = ("idx", "lo", "hi", "wall_p", "wall_w", "ref_pos", "n_pairs", "n_wall_pairs")
+    for name in same:
+        np.testing.assert_array_equal(getattr(back.nbrs, name), getattr(ens.state.nbrs, name))
+    for a, b in zip(jax.tree.leaves(back.contacts), jax.tree.leaves(ens.state.contacts)):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(jax.tree.leaves(back.bodies), jax.tree.leaves(ens.state.bodies)):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(back.body, ens.state.body)
+    assert int(np.sum(np.asarray(ens.state.nbrs.n_pairs))) > 0
+
+
+def test_layout_names_why_an_ensemble_cannot_be_packed():
+    sim = _lattice_sim(0, n=8)
+    ens = jd.Ensemble.replicate(sim, e_n=[0.3, 0.6])
+    assert ens.layout() == "vmap"
+    with pytest.raises(jd.InputError, match="parameters or clocks differ"):
+        ens.advance(4, layout="packed")
+    with pytest.raises(jd.InputError, match="layout must be"):
+        ens.advance(4, layout="packd")
 
 
 def _primitives(jaxpr, out):

@@ -12,6 +12,14 @@ the trajectory it would follow alone.
 
 The ensemble axis can be sharded over devices (:meth:`Ensemble.shard`), on
 one host or on several after ``jax.distributed.initialize()``.
+
+Two layouts step the members (``advance(layout=...)``): ``"vmap"``, above,
+and ``"packed"``: the members end to end on one long particle axis, stepped
+as one system whose neighbour search never pairs two members
+(:mod:`jaxdem.engine.packing`). On a CPU the packed step is the faster one
+(benchmarks/README.md, "Ensembles"), so ``layout=None`` picks it there
+whenever the members can be packed (same parameters and clock, no
+self-gravity), and ``"vmap"`` otherwise and on other backends.
 """
 
 from __future__ import annotations
@@ -37,6 +45,7 @@ from .runner import (
     chunk_length,
     drive,
 )
+from . import packing
 from .simulation import Simulation
 from .state import State
 from .system import Params, System, resolved
@@ -186,16 +195,40 @@ class Ensemble(eqx.Module):
         return dataclasses.replace(self, state=state, params=params)
 
     # -- advancing ------------------------------------------------------------
-    def advance(self, n_steps: int, *, checkpoint=False, throw: bool = True) -> Ensemble:
+    def layout(self, layout: str | None = None) -> str:
+        """The layout :meth:`advance` uses for ``layout`` (``None``: the faster one here).
+
+        ``None`` gives ``"packed"`` on a CPU when the members can be packed
+        (:func:`jaxdem.engine.packing.why_not_packed`), else ``"vmap"``. Asking
+        for ``"packed"`` when they cannot raises :class:`InputError` with the reason.
+        """
+        if layout not in (None, "vmap", "packed"):
+            raise InputError(f"layout must be None, 'vmap' or 'packed', not {layout!r}.")
+        if layout == "vmap" or (layout is None and (self.size == 1 or _backend() != "cpu")):
+            return "vmap"
+        reason = packing.why_not_packed(self.state, self.params, self.system)
+        if reason is not None and layout == "packed":
+            raise InputError(f"this ensemble cannot be packed: {reason}; use layout='vmap'.")
+        return "vmap" if reason is not None else "packed"
+
+    def advance(
+        self, n_steps: int, *, checkpoint=False, throw: bool = True, layout: str | None = None
+    ) -> Ensemble:
         """``n_steps`` steps of every member in one compiled call, with fixed capacities.
 
         Pure and differentiable; ``checkpoint`` and ``throw`` as in
-        :func:`jaxdem.advance` (an overflow or non-finite state of any member raises).
+        :func:`jaxdem.advance` (an overflow or non-finite state of any member
+        raises). ``layout``: ``"vmap"``, ``"packed"`` or ``None`` (see
+        :meth:`layout`); every layout gives the same trajectories to round-off.
         """
         _check_multiple(n_steps, self.system)
         seg = _unit_segment(n_steps, _every(self.system), checkpoint)
         system = resolved(self.system, self.params)
-        state = _ensemble_evolve(self.state, self.params, system, n_steps, seg, throw)
+        if self.layout(layout) == "packed":
+            first = jax.tree.map(lambda x: x[0], self.params)
+            state = _packed_evolve(self.state, first, system, n_steps, seg, throw)
+        else:
+            state = _ensemble_evolve(self.state, self.params, system, n_steps, seg, throw)
         return dataclasses.replace(self, state=state)
 
     def run(
@@ -205,8 +238,9 @@ class Ensemble(eqx.Module):
         chunk: int | None = None,
         progress: bool = True,
         callback: Callable[[Ensemble], None] | None = None,
+        layout: str | None = None,
     ) -> Ensemble:
-        """Advance every member ``n_steps`` steps in compiled chunks.
+        """Advance every member ``n_steps`` steps in compiled chunks (``layout`` as in :meth:`advance`).
 
         Between chunks, as :func:`jaxdem.run` does for one simulation: an
         overflow of any member's lists grows the shared capacities and redoes
@@ -227,7 +261,7 @@ class Ensemble(eqx.Module):
             return ens
 
         return drive(
-            self, n_steps, chunk, advance_chunk=lambda e, n: e.advance(n, throw=False),
+            self, n_steps, chunk, advance_chunk=lambda e, n: e.advance(n, throw=False, layout=layout),
             lists=lambda e: jax.tree.map(lambda x: jnp.max(x, axis=0), e.state.nbrs),
             resize=lambda e, cfg: e._with_config(cfg), after_chunk=after_chunk,
             progress=progress,
@@ -263,6 +297,20 @@ def _ensemble_evolve(state, params, system, n_steps, segment, throw=True):
         return checked(s) if throw else s
 
     return jax.vmap(one, axis_name=system.ensemble_axis)(state, params)
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5))
+def _packed_evolve(state, params, system, n_steps, segment, throw=True):
+    every = _every(system) if segment else None
+    packed = packing.pack(state)
+    one = packing.packed_system(system, state.pos.shape[0])
+    packed = _evolve(packed, params, one, n_steps, every=every, segment=segment)[0]
+    state = packing.unpack(packed, state)
+    return jax.vmap(checked)(state) if throw else state
+
+
+def _backend() -> str:
+    return jax.default_backend()
 
 
 # -- parameter paths ----------------------------------------------------------

@@ -87,6 +87,22 @@ def _segment(values: V3, ids, n) -> V3:
     return values.map(lambda c: jax.ops.segment_sum(c, ids, num_segments=n))
 
 
+def _tally(touching, ratio, owner, n: int, groups: int):
+    """Touching count and largest overlap ratio; per block of ``groups`` if packed.
+
+    ``owner`` ``(P,)`` is the particle of each entry (``n`` when empty). With
+    ``groups > 1`` (an ensemble packed into one particle axis) both are
+    ``(groups,)``, one per member, so each member reports its own contacts.
+    """
+    ratio = jnp.where(touching, ratio, 0.0)
+    if groups == 1:
+        return jnp.sum(touching), jnp.max(ratio, initial=0.0)
+    block = jnp.minimum(owner, n - 1) // (n // groups)
+    count = jax.ops.segment_sum(touching.astype(jnp.int32), block, num_segments=groups)
+    worst = jax.ops.segment_max(ratio, block, num_segments=groups)
+    return count, jnp.maximum(worst, 0.0)
+
+
 def pair_forces(
     model: ContactModel,
     cfg: NeighborConfig,
@@ -150,9 +166,8 @@ def pair_forces(
     lever = V.cross(n_hat, f_t)
     total_force = _segment(force, lo, n) - _segment(force, hi, n)
     total_torque = _segment(lever * l_lo + moment, lo, n) + _segment(lever * l_hi - moment, hi, n)
-    touching = overlap > 0
-    ratio = jnp.max(jnp.where(touching, overlap / jnp.minimum(s_lo, s_hi), 0.0), initial=0.0)
-    return total_force, total_torque, hist, jnp.sum(touching), ratio
+    count, ratio = _tally(overlap > 0, overlap / jnp.minimum(s_lo, s_hi), lo, n, cfg.groups)
+    return total_force, total_torque, hist, count, ratio
 
 
 def wall_forces(
@@ -163,17 +178,20 @@ def wall_forces(
     particles: Particles,
     nbrs: NeighborList,
     hist: ContactHistory,
+    groups: int = 1,
 ):
     """Force and torque (:class:`V3`, ``(N,)``) from the particle-wall list ``(Q,)``.
 
     The wall is a neighbour of infinite mass and radius; the contact point is
     on the wall surface, so the lever arm is the centre's distance to it.
+    ``groups`` as in :attr:`NeighborConfig.groups` (per-member tallies).
     """
     wall_p, wall_w = nbrs.wall_p, nbrs.wall_w
     n = particles.radius.shape[0]
     if walls.count == 0:
         zero = particles.pos * 0.0
-        return zero, zero, hist, jnp.asarray(0), jnp.asarray(0.0, particles.radius.dtype)
+        none = jnp.zeros((groups,) if groups > 1 else (), jnp.int32)
+        return zero, zero, hist, none, none.astype(particles.radius.dtype)
     valid = wall_p < n
     p = particles.take(jnp.minimum(wall_p, n - 1))
     rows = lambda a: V3.from_array(a[wall_w], axis=1)  # noqa: E731
@@ -204,9 +222,8 @@ def wall_forces(
     force, f_t, moment, hist = contact_law(model, mat, dt, geom, hist)
     force, f_t, moment, dist = _fusion.stage((force, f_t, moment, dist))
     torque = V.cross(n_hat, f_t) * dist + moment
-    touching = overlap > 0
-    ratio = jnp.max(jnp.where(touching, overlap / s, 0.0), initial=0.0)
-    return _segment(force, wall_p, n), _segment(torque, wall_p, n), hist, jnp.sum(touching), ratio
+    count, ratio = _tally(overlap > 0, overlap / s, wall_p, n, groups)
+    return _segment(force, wall_p, n), _segment(torque, wall_p, n), hist, count, ratio
 
 
 def inline_field(system: System) -> bool:
@@ -282,7 +299,14 @@ def contact_forces(state: State, params: Params, system: System, vel, spin, time
         )  # fmt: skip
     with jax.named_scope("walls"):
         f_w, t_w, h_w, n_w, ov_w = wall_forces(
-            model, params.walls, time, dt, particles, state.nbrs, state.contacts.walls
+            model,
+            params.walls,
+            time,
+            dt,
+            particles,
+            state.nbrs,
+            state.contacts.walls,
+            system.neighbors.groups,
         )
     force = (f_p + f_w).stack(axis=1)
     torque = (t_p + t_w).stack(axis=1)

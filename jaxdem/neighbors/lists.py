@@ -49,7 +49,7 @@ __all__ = [
     "NeighborConfig", "NeighborList", "NeighborSearch", "build", "needs_rebuild", "remap_history",
 ]  # fmt: skip
 
-_HASH_PRIMES = (73856093, 19349663, 83492791)
+_HASH_PRIMES = (73856093, 19349663, 83492791, 49979687)
 
 
 class NeighborConfig(eqx.Module):
@@ -74,6 +74,12 @@ class NeighborConfig(eqx.Module):
             against the large ones directly (``n_large`` extra candidates per
             particle), instead of cells of twice the largest radius holding
             hundreds of grains each. ``Simulation.create`` sets it.
+        groups: the particles form ``groups`` equal consecutive blocks that
+            are never neighbours of one another (``"cell"`` and ``"brute"``
+            backends): the members of an ensemble packed into one long
+            particle axis (:mod:`jaxdem.engine.packing`). Each block has its
+            own cells (the block number is part of the cell key), so the
+            search costs what it costs for the blocks one by one.
     """
 
     capacity: int = eqx.field(static=True)
@@ -86,9 +92,15 @@ class NeighborConfig(eqx.Module):
     periodic_box: tuple[float, float, float] | None = eqx.field(static=True, default=None)
     backend: Literal["cell", "brute", "jaxmd"] = eqx.field(static=True, default="cell")
     n_large: int = eqx.field(static=True, default=0)
+    groups: int = eqx.field(static=True, default=1)
 
     def __check_init__(self):
         _check_backend(self.backend)
+        if self.groups > 1 and (self.backend == "jaxmd" or self.n_large):
+            raise InputError(
+                f"NeighborConfig(groups={self.groups}) needs backend 'cell' or 'brute' and no "
+                f"large particles (got backend={self.backend!r}, n_large={self.n_large})."
+            )
         if self.periodic_box is not None:
             small = [b for b in self.periodic_box if b < 3 * self.cell_size]
             if small and self.backend == "cell":
@@ -260,6 +272,11 @@ def cell_reach(radius, cfg: NeighborConfig) -> float:
     return 2.0 * float(np.max(r, initial=0.0)) + cfg.skin
 
 
+def group_of(index, n: int, cfg: NeighborConfig):
+    """The block (:attr:`NeighborConfig.groups`) of particle ``index`` among ``n``."""
+    return index // (n // cfg.groups)
+
+
 def _pair_mask(pos_t, radius, body, cand, cfg, margin):
     """Which candidates ``cand`` (C, N) are neighbours ``j > p`` of their column's particle."""
     n = radius.shape[0]
@@ -268,15 +285,21 @@ def _pair_mask(pos_t, radius, body, cand, cfg, margin):
     d = displacement(V3(*(c[safe] for c in pos_t)), p, cfg)
     reach = radius[None, :] + radius[safe] + margin
     own = jnp.arange(n)[None, :]
-    return (cand < n) & (cand > own) & (body[safe] != body[None, :]) & (V.norm_sq(d) < reach**2)
+    mask = (cand < n) & (cand > own) & (body[safe] != body[None, :]) & (V.norm_sq(d) < reach**2)
+    if cfg.groups > 1:  # a hash collision can bring another block's particles
+        mask = mask & (group_of(safe, n, cfg) == group_of(own, n, cfg))
+    return mask
 
 
-def _cell_keys(cells, cfg: NeighborConfig):
+def _cell_keys(cells, cfg: NeighborConfig, group=0):
+    """Key of each cell ``(3, ...)`` int32, of block ``group`` (``NeighborConfig.groups``)."""
     if cfg.periodic_box is not None:
         g = jnp.asarray(cfg.grid_shape, cells.dtype).reshape((3,) + (1,) * (cells.ndim - 1))
         c = jnp.mod(cells, g)
-        return (c[0] * g[1] + c[1]) * g[2] + c[2]
+        return ((group * g[0] + c[0]) * g[1] + c[1]) * g[2] + c[2]
     h = (cells[0] * _HASH_PRIMES[0]) ^ (cells[1] * _HASH_PRIMES[1]) ^ (cells[2] * _HASH_PRIMES[2])
+    if cfg.groups > 1:
+        h = h ^ (group * _HASH_PRIMES[3])
     return h & (cfg.table_size - 1)
 
 
@@ -290,16 +313,19 @@ def _candidates_cell(pos_t, cfg: NeighborConfig):
             [b / g for b, g in zip(cfg.periodic_box, cfg.grid_shape, strict=True)], pos_t.dtype
         )[:, None]
     cells = jnp.floor(pos_t / side).astype(jnp.int32)
-    keys = _cell_keys(cells, cfg)
+    group = group_of(jnp.arange(n, dtype=jnp.int32), n, cfg) if cfg.groups > 1 else 0
+    keys = _cell_keys(cells, cfg, group)
     order = jnp.argsort(keys)
     offsets = jnp.stack(
         jnp.meshgrid(*([jnp.arange(-1, 2, dtype=jnp.int32)] * 3), indexing="ij")
     ).reshape(3, 27)
-    nkeys = _cell_keys(cells[:, None, :] + offsets[:, :, None], cfg)  # (27, N)
+    nkeys = _cell_keys(cells[:, None, :] + offsets[:, :, None], cfg, group)  # (27, N)
     # Two offsets can share a key (hash collision, small periodic grid): visit once.
     earlier = jnp.tril(jnp.ones((27, 27), bool), k=-1)
     dup = jnp.any((nkeys[:, None, :] == nkeys[None, :, :]) & earlier[:, :, None], axis=1)
-    n_keys = cfg.table_size if cfg.periodic_box is None else int(np.prod(cfg.grid_shape))
+    n_keys = (
+        cfg.table_size if cfg.periodic_box is None else cfg.groups * int(np.prod(cfg.grid_shape))
+    )
     counts = jnp.zeros((n_keys,), jnp.int32).at[keys].add(1)
     starts = jnp.cumsum(counts) - counts  # first sorted position of each key
     start = starts[nkeys]

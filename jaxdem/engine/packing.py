@@ -1,0 +1,223 @@
+"""Packing an ensemble into one system: M members laid end to end on one particle axis.
+
+On XLA's CPU backend a ``vmap``-ed step of M small members runs the batched
+gathers and scatters of the pair loop slowly, and the step of one
+1000-sphere member is too small to keep two cores busy; one system of M N
+particles does both (measured in benchmarks/README.md, "Ensembles").
+:func:`pack` lays the members' particles and bodies end to end, with
+:attr:`~jaxdem.neighbors.lists.NeighborConfig.groups` = M so that no pair
+ever joins two members, and :func:`unpack` splits the result back. The step
+is then the single-system step: each member follows the trajectory it
+follows alone, to round-off (its contact sums are added in another order,
+and all members rebuild their lists together, with the same contacts).
+
+Packing needs members that differ only in their states: the same parameters,
+the same time, no self-gravity or point masses (which would couple the
+members), no spin-up or tidal frame (defined on the whole system), and the
+``"cell"`` or ``"brute"`` search without large particles.
+:func:`why_not_packed` names what stands in the way.
+
+The list layouts of :mod:`jaxdem.neighbors.lists` make both directions
+gathers: a member's pair entries are its valid slots in particle order, so
+the packed list is the members' lists back to back, and the particle-wall
+list, sorted by particle, likewise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..neighbors.lists import NeighborList, _flatten_pairs
+from .state import Contacts, Diagnostics, State
+from .system import System
+
+__all__ = ["why_not_packed", "packed_system", "pack", "unpack"]
+
+# Leaves of State that are one value for the whole system, not per particle.
+_SHARED = ("time", "time_lo", "step_count")
+
+
+def why_not_packed(state: State, params, system: System) -> str | None:
+    """Why the ensemble ``(state, params)`` (leading axis M) cannot be packed, or ``None``.
+
+    The parameters and clocks must be concrete (their values are compared);
+    the particles' arrays may be traced (differentiated).
+    """
+    cfg = system.neighbors
+    compared = jax.tree.leaves(params) + [getattr(state, f) for f in _SHARED]
+    compared = [x for x in compared if x is not None]
+    if any(isinstance(x, jax.core.Tracer) for x in compared):
+        return "the parameters or clocks are traced (packing compares their values)"
+    if system.gravity is not None or state.points is not None:
+        return "self-gravity and point masses act between members once packed"
+    if system.spin_up or system.tidal:
+        return "the spin-up and the tidal frame are defined on the whole system"
+    if cfg.backend not in ("cell", "brute") or cfg.n_large:
+        return f"the {cfg.backend!r} search with {cfg.n_large} large particles does not pack"
+    concrete = [x for x in jax.tree.leaves(state) if not isinstance(x, jax.core.Tracer)]
+    if len({d for x in concrete + compared if hasattr(x, "devices") for d in x.devices()}) > 1:
+        return "the ensemble is sharded over several devices"
+    for x in compared:
+        if not np.all(np.asarray(x) == np.asarray(x)[:1]):
+            return "the members' parameters or clocks differ"
+    return None
+
+
+def packed_system(system: System, m: int) -> System:
+    """The system of ``m`` members packed: lists ``m`` times longer, ``groups = m``."""
+    cfg = system.neighbors
+    table = cfg.table_size * (1 << max(m - 1, 0).bit_length())
+    cfg = dataclasses.replace(
+        cfg,
+        groups=m,
+        pair_capacity=m * cfg.pair_capacity,
+        wall_capacity=m * cfg.wall_capacity,
+        table_size=min(table, 1 << 24),
+    )
+    return dataclasses.replace(system, neighbors=cfg, ensemble_axis=None)
+
+
+def _flat(x):
+    return x.reshape((-1,) + x.shape[2:])
+
+
+def _member_offsets(m: int, per_member: int):
+    return (jnp.arange(m, dtype=jnp.int32) * per_member)[:, None]
+
+
+def _back_to_back(rows, counts, size: int, fill):
+    """``(size, ...)``: the first ``counts[i]`` entries of each row of ``rows`` ``(M, C, ...)``."""
+    m, c = rows.shape[:2]
+    ends = jnp.cumsum(counts)
+    slot = jnp.arange(size)
+    owner = jnp.searchsorted(ends, slot, side="right")
+    safe = jnp.minimum(owner, m - 1)
+    j = jnp.clip(slot - (ends - counts)[safe], 0, max(c - 1, 0))
+    ok = (owner < m).reshape((size,) + (1,) * (rows.ndim - 2))
+    return jnp.where(ok, rows[safe, j], fill).astype(rows.dtype)
+
+
+def _split(flat, counts, c: int, fill):
+    """``(M, c, ...)``: row ``i`` is ``flat[start_i : start_i + counts[i]]`` padded with ``fill``."""
+    starts = jnp.cumsum(counts) - counts
+    j = jnp.arange(c)
+    src = jnp.clip(starts[:, None] + j[None, :], 0, max(flat.shape[0] - 1, 0))
+    ok = (j[None, :] < counts[:, None]).reshape(counts.shape + (c,) + (1,) * (flat.ndim - 1))
+    return jnp.where(ok, flat[src], fill).astype(flat.dtype)
+
+
+def pack(state: State) -> State:
+    """One state of ``M N`` particles from an ensemble state (leading axis ``M``)."""
+    m, n = state.pos.shape[:2]
+    nb = state.nbrs
+    nbodies = n if state.bodies is None else state.bodies.com.shape[1]
+    total = m * n
+    off = _member_offsets(m, n)
+    idx = jnp.where(nb.idx < n, nb.idx + off[:, :, None], total)  # (M, K, N)
+    n_pair = jnp.sum(nb.lo < n, axis=1)
+    n_wall = jnp.sum(nb.wall_p < n, axis=1)
+    p_cap, q_cap = m * nb.lo.shape[1], m * nb.wall_p.shape[1]
+    pairs = lambda a, fill: _back_to_back(a, n_pair, p_cap, fill)  # noqa: E731
+    walls = lambda a, fill: _back_to_back(a, n_wall, q_cap, fill)  # noqa: E731
+    # All members share the walls; if their lists were built at different wall
+    # positions, no one reference is right for all: rebuild at the first step.
+    same_walls = jnp.all(nb.ref_wall == nb.ref_wall[:1])
+    lists = NeighborList(
+        idx=jnp.transpose(idx, (1, 0, 2)).reshape(idx.shape[1], total),
+        lo=pairs(jnp.where(nb.lo < n, nb.lo + off, total), total),
+        hi=pairs(jnp.where(nb.hi < n, nb.hi + off, total), total),
+        wall_p=walls(jnp.where(nb.wall_p < n, nb.wall_p + off, total), total),
+        wall_w=walls(nb.wall_w, 0),
+        ref_pos=jnp.where(same_walls, _flat(nb.ref_pos), jnp.inf),
+        ref_wall=nb.ref_wall[0],
+        overflow=jnp.any(nb.overflow),
+        n_builds=jnp.zeros((), jnp.int32),
+        max_count=jnp.max(nb.max_count),
+        max_occupancy=jnp.max(nb.max_occupancy),
+        n_pairs=jnp.sum(n_pair).astype(jnp.int32),
+        n_wall_pairs=jnp.sum(n_wall).astype(jnp.int32),
+    )
+    contacts = Contacts(
+        pairs=jax.tree.map(lambda h: pairs(h, 0), state.contacts.pairs),
+        walls=jax.tree.map(lambda h: walls(h, 0), state.contacts.walls),
+    )
+    per_particle = {
+        f.name: _flat(getattr(state, f.name))
+        for f in dataclasses.fields(State)
+        if f.name not in _SHARED + ("nbrs", "contacts", "diagnostics", "bodies", "body")
+        and getattr(state, f.name) is not None
+        and f.name not in ("points", "gravity_plan")
+    }
+    shared = {f: None if getattr(state, f) is None else getattr(state, f)[0] for f in _SHARED}
+    bodies = None if state.bodies is None else jax.tree.map(_flat, state.bodies)
+    return dataclasses.replace(
+        state, **per_particle, **shared, bodies=bodies,
+        body=_flat(state.body + _member_offsets(m, nbodies)),
+        nbrs=lists, contacts=contacts, diagnostics=state.diagnostics,
+    )  # fmt: skip
+
+
+def unpack(packed: State, like: State) -> State:
+    """The ensemble state (leading axis ``M``) of ``packed``; ``like`` is the state packed."""
+    m, n = like.pos.shape[:2]
+    nb, old = packed.nbrs, like.nbrs
+    k, p_cap, q_cap = old.idx.shape[1], old.lo.shape[1], old.wall_p.shape[1]
+    nbodies = n if like.bodies is None else like.bodies.com.shape[1]
+    total = m * n
+    off = _member_offsets(m, n)
+    idx = jnp.transpose(nb.idx.reshape(k, m, n), (1, 0, 2))
+    idx = jnp.where(idx < total, idx - off[:, :, None], n)
+    lo, hi, _, n_pair = jax.vmap(lambda i: _flatten_pairs(i, p_cap))(idx)
+    wall_owner = jnp.minimum(nb.wall_p, total - 1) // n
+    n_wall = jax.ops.segment_sum((nb.wall_p < total).astype(jnp.int32), wall_owner, m)
+    kept_p, kept_w = jnp.minimum(n_pair, p_cap), jnp.minimum(n_wall, q_cap)
+    wall_p = _split(nb.wall_p, kept_w, q_cap, total)
+    lists = NeighborList(
+        idx=idx,
+        lo=lo,
+        hi=hi,
+        wall_p=jnp.where(wall_p < total, wall_p - off, n),
+        wall_w=_split(nb.wall_w, kept_w, q_cap, 0),
+        ref_pos=nb.ref_pos.reshape(m, n, 3),
+        ref_wall=jnp.broadcast_to(nb.ref_wall, old.ref_wall.shape),
+        overflow=nb.overflow | (n_pair > p_cap) | (n_wall > q_cap),
+        n_builds=old.n_builds + nb.n_builds,
+        max_count=jnp.broadcast_to(nb.max_count, (m,)),
+        max_occupancy=jnp.broadcast_to(nb.max_occupancy, (m,)),
+        n_pairs=n_pair.astype(jnp.int32),
+        n_wall_pairs=n_wall.astype(jnp.int32),
+    )
+    contacts = Contacts(
+        pairs=jax.tree.map(lambda h: _split(h, kept_p, p_cap, 0), packed.contacts.pairs),
+        walls=jax.tree.map(lambda h: _split(h, kept_w, q_cap, 0), packed.contacts.walls),
+    )
+
+    def rows(x, like_x):
+        return None if x is None else x.reshape(like_x.shape)
+
+    per_particle = {
+        f.name: rows(getattr(packed, f.name), getattr(like, f.name))
+        for f in dataclasses.fields(State)
+        if f.name not in _SHARED + ("nbrs", "contacts", "diagnostics", "bodies", "body")
+        and f.name not in ("points", "gravity_plan")
+        and getattr(like, f.name) is not None
+    }
+    shared = {
+        f: None if getattr(packed, f) is None else jnp.broadcast_to(getattr(packed, f), (m,))
+        for f in _SHARED
+    }
+    bodies = None if like.bodies is None else jax.tree.map(rows, packed.bodies, like.bodies)
+    diag = packed.diagnostics
+    return dataclasses.replace(
+        like, **per_particle, **shared, bodies=bodies,
+        body=packed.body.reshape(m, n) - _member_offsets(m, nbodies),
+        nbrs=lists, contacts=contacts,
+        diagnostics=Diagnostics(
+            n_pair_contacts=diag.n_pair_contacts, n_wall_contacts=diag.n_wall_contacts,
+            max_overlap=diag.max_overlap,
+        ),
+    )  # fmt: skip
