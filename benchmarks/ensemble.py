@@ -31,7 +31,6 @@ import os
 import time
 
 import numpy as np
-
 from _common import apply_dtype, base_argparser, device_kind, emit, peak_rss_mb, time_fn
 
 

@@ -114,9 +114,10 @@ def test_pack_then_unpack_gives_back_the_ensemble(x64):
     same = ("idx", "lo", "hi", "wall_p", "wall_w", "ref_pos", "n_pairs", "n_wall_pairs")
     for name in same:
         np.testing.assert_array_equal(getattr(back.nbrs, name), getattr(ens.state.nbrs, name))
-    for a, b in zip(jax.tree.leaves(back.contacts), jax.tree.leaves(ens.state.contacts)):
+    packed_back = jax.tree.leaves(back.contacts)
+    for a, b in zip(packed_back, jax.tree.leaves(ens.state.contacts), strict=True):
         np.testing.assert_array_equal(a, b)
-    for a, b in zip(jax.tree.leaves(back.bodies), jax.tree.leaves(ens.state.bodies)):
+    for a, b in zip(jax.tree.leaves(back.bodies), jax.tree.leaves(ens.state.bodies), strict=True):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(back.body, ens.state.body)
     assert int(np.sum(np.asarray(ens.state.nbrs.n_pairs))) > 0

@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import InputError, SimulationError
+from . import packing
 from .capacity import resize_state
 from .runner import (
     _check_multiple,
@@ -45,7 +46,6 @@ from .runner import (
     chunk_length,
     drive,
 )
-from . import packing
 from .simulation import Simulation
 from .state import State
 from .system import Params, System, resolved
@@ -240,13 +240,13 @@ class Ensemble(eqx.Module):
         callback: Callable[[Ensemble], None] | None = None,
         layout: str | None = None,
     ) -> Ensemble:
-        """Advance every member ``n_steps`` steps in compiled chunks (``layout`` as in :meth:`advance`).
+        """Advance every member ``n_steps`` steps in compiled chunks.
 
         Between chunks, as :func:`jaxdem.run` does for one simulation: an
         overflow of any member's lists grows the shared capacities and redoes
         the chunk for all; overlaps and non-finite states of any member warn
         or stop (the message names the member); ``callback(ensemble)`` runs
-        after every chunk.
+        after every chunk. ``layout`` as in :meth:`advance`.
         """
         n_steps, chunk = chunk_length(n_steps, self.system, chunk)
         warned = False
@@ -261,7 +261,8 @@ class Ensemble(eqx.Module):
             return ens
 
         return drive(
-            self, n_steps, chunk, advance_chunk=lambda e, n: e.advance(n, throw=False, layout=layout),
+            self, n_steps, chunk,
+            advance_chunk=lambda e, n: e.advance(n, throw=False, layout=layout),
             lists=lambda e: jax.tree.map(lambda x: jnp.max(x, axis=0), e.state.nbrs),
             resize=lambda e, cfg: e._with_config(cfg), after_chunk=after_chunk,
             progress=progress,

@@ -102,7 +102,10 @@ def _back_to_back(rows, counts, size: int, fill):
 
 
 def _split(flat, counts, c: int, fill):
-    """``(M, c, ...)``: row ``i`` is ``flat[start_i : start_i + counts[i]]`` padded with ``fill``."""
+    """``(M, c, ...)``: row ``i`` is ``flat[start_i : start_i + counts[i]]``, padded with ``fill``.
+
+    ``start_i`` is the sum of the counts before row ``i``.
+    """
     starts = jnp.cumsum(counts) - counts
     j = jnp.arange(c)
     src = jnp.clip(starts[:, None] + j[None, :], 0, max(flat.shape[0] - 1, 0))
