@@ -99,10 +99,8 @@ def main():
             ens = ens.shard()
         t = time_fn(lambda ens=ens: ens.advance(steps).state.pos, repeats=repeats)
         tv = time_fn(lambda ens=ens: ens.advance(steps, layout="vmap").state.pos, repeats=repeats)
-        t0 = time.perf_counter()
-        for s in sims_all[:m]:
-            jax.block_until_ready(single(s))
-        seq = time.perf_counter() - t0
+        run_all = lambda m=m: [jax.block_until_ready(single(s)) for s in sims_all[:m]]  # noqa: E731
+        seq = time_fn(run_all, repeats=repeats)["median_s"]
         ps = m * args.n * steps
         row = {
             "m": m,
