@@ -105,6 +105,24 @@ def test_packed_layout_reports_overflow_and_run_grows_the_lists(x64):
     np.testing.assert_allclose(grown.member(1).state.pos, alone.state.pos, rtol=0, atol=1e-13)
 
 
+@pytest.mark.slow  # two reverse-mode compilations: minutes on a cold cache
+def test_gradient_through_the_packed_layout_equals_the_vmap_one(x64):
+    """Packing and unpacking are gathers: derivatives with respect to the members'
+    states flow through them as through the vmap layout."""
+    ens = jd.Ensemble.stack([_lattice_sim(s, np.float64, n=16) for s in range(2)])
+
+    def height(vel, layout):
+        state = dataclasses.replace(ens.state, vel=vel)
+        out = dataclasses.replace(ens, state=state).advance(600, layout=layout)
+        return jnp.sum(out.state.pos[..., 2] * jnp.arange(1.0, 17.0))
+
+    vel = ens.state.vel + 0.05
+    g_packed = jax.grad(height)(vel, "packed")
+    g_vmap = jax.grad(height)(vel, "vmap")
+    assert float(jnp.max(jnp.abs(g_vmap))) > 0
+    np.testing.assert_allclose(g_packed, g_vmap, rtol=1e-10, atol=1e-14)
+
+
 def test_pack_then_unpack_gives_back_the_ensemble(x64):
     """Lists, contact history and per-body arrays survive packing member for member."""
     from jaxdem.engine import packing
