@@ -204,7 +204,9 @@ class Ensemble(eqx.Module):
         """
         if layout not in (None, "vmap", "packed"):
             raise InputError(f"layout must be None, 'vmap' or 'packed', not {layout!r}.")
-        if layout == "vmap" or (layout is None and (self.size == 1 or _backend() != "cpu")):
+        if layout == "vmap" or (
+            layout is None and (self.size == 1 or jax.default_backend() != "cpu")
+        ):
             return "vmap"
         reason = packing.why_not_packed(self.state, self.params, self.system)
         if reason is not None and layout == "packed":
@@ -308,10 +310,6 @@ def _packed_evolve(state, params, system, n_steps, segment, throw=True):
     packed = _evolve(packed, params, one, n_steps, every=every, segment=segment)[0]
     state = packing.unpack(packed, state)
     return jax.vmap(checked)(state) if throw else state
-
-
-def _backend() -> str:
-    return jax.default_backend()
 
 
 # -- parameter paths ----------------------------------------------------------

@@ -32,13 +32,24 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..neighbors.lists import NeighborList, _flatten_pairs
-from .state import Contacts, Diagnostics, State
+from .state import Contacts, State
 from .system import System
 
 __all__ = ["why_not_packed", "packed_system", "pack", "unpack"]
 
 # Leaves of State that are one value for the whole system, not per particle.
 _SHARED = ("time", "time_lo", "step_count")
+# Fields of State that pack and unpack treat on their own (or that packing excludes).
+_OWN = _SHARED + ("nbrs", "contacts", "diagnostics", "bodies", "body", "points", "gravity_plan")
+
+
+def _per_particle(state: State) -> list[str]:
+    """The per-particle fields of ``state`` (``(N, ...)`` leaves), set ones only."""
+    return [
+        f.name
+        for f in dataclasses.fields(State)
+        if f.name not in _OWN and getattr(state, f.name) is not None
+    ]
 
 
 def why_not_packed(state: State, params, system: System) -> str | None:
@@ -148,19 +159,13 @@ def pack(state: State) -> State:
         pairs=jax.tree.map(lambda h: pairs(h, 0), state.contacts.pairs),
         walls=jax.tree.map(lambda h: walls(h, 0), state.contacts.walls),
     )
-    per_particle = {
-        f.name: _flat(getattr(state, f.name))
-        for f in dataclasses.fields(State)
-        if f.name not in _SHARED + ("nbrs", "contacts", "diagnostics", "bodies", "body")
-        and getattr(state, f.name) is not None
-        and f.name not in ("points", "gravity_plan")
-    }
+    per_particle = {name: _flat(getattr(state, name)) for name in _per_particle(state)}
     shared = {f: None if getattr(state, f) is None else getattr(state, f)[0] for f in _SHARED}
     bodies = None if state.bodies is None else jax.tree.map(_flat, state.bodies)
     return dataclasses.replace(
         state, **per_particle, **shared, bodies=bodies,
         body=_flat(state.body + _member_offsets(m, nbodies)),
-        nbrs=lists, contacts=contacts, diagnostics=state.diagnostics,
+        nbrs=lists, contacts=contacts,
     )  # fmt: skip
 
 
@@ -203,24 +208,15 @@ def unpack(packed: State, like: State) -> State:
         return None if x is None else x.reshape(like_x.shape)
 
     per_particle = {
-        f.name: rows(getattr(packed, f.name), getattr(like, f.name))
-        for f in dataclasses.fields(State)
-        if f.name not in _SHARED + ("nbrs", "contacts", "diagnostics", "bodies", "body")
-        and f.name not in ("points", "gravity_plan")
-        and getattr(like, f.name) is not None
+        name: rows(getattr(packed, name), getattr(like, name)) for name in _per_particle(like)
     }
     shared = {
         f: None if getattr(packed, f) is None else jnp.broadcast_to(getattr(packed, f), (m,))
         for f in _SHARED
     }
     bodies = None if like.bodies is None else jax.tree.map(rows, packed.bodies, like.bodies)
-    diag = packed.diagnostics
     return dataclasses.replace(
         like, **per_particle, **shared, bodies=bodies,
         body=packed.body.reshape(m, n) - _member_offsets(m, nbodies),
-        nbrs=lists, contacts=contacts,
-        diagnostics=Diagnostics(
-            n_pair_contacts=diag.n_pair_contacts, n_wall_contacts=diag.n_wall_contacts,
-            max_overlap=diag.max_overlap,
-        ),
+        nbrs=lists, contacts=contacts, diagnostics=packed.diagnostics,
     )  # fmt: skip
