@@ -4,8 +4,9 @@ Builds M realizations of the ``box-fill`` scenario (1000 spheres, seeds
 0..M-1, all with member 0's parameters: the scenario sizes k_n and dt from
 each packing's speeds, 0.1% apart), lets them fall for a while so that
 contacts are at work (20000 steps: the lattice has fallen onto the floor;
-``pair_contacts_per_member`` says how many), then times ``Ensemble.advance`` in its default layout
-(``"packed"`` on a CPU: the members end to end on one particle axis) and in
+``pair_contacts_per_member`` says how many), then times ``Ensemble.advance``
+in its default layout (``"packed"`` on a CPU: the members end to end on one
+particle axis) and in
 ``layout="vmap"`` (one ``vmap``-ed scan, one rebuild decision for all)
 against M sequential ``jd.advance`` calls of the members, in the same
 process. Reports particle-steps per second for each M, and for the largest
