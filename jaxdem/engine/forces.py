@@ -32,7 +32,7 @@ from .._errors import InputError
 from ..gravity.field import gravity_accelerations, point_mass_field
 from ..gravity.tidal import hyperbolic_orbit, tidal_acceleration
 from ..gravity.tree import fast_accelerations
-from ..neighbors.lists import NeighborConfig, NeighborList, minimum_image
+from ..neighbors.lists import NeighborConfig, NeighborList, group_of, minimum_image
 from ..physics import floatpair as fp
 from ..physics import fusion as _fusion
 from ..physics import vec as V
@@ -97,7 +97,7 @@ def _tally(touching, ratio, owner, n: int, groups: int):
     ratio = jnp.where(touching, ratio, 0.0)
     if groups == 1:
         return jnp.sum(touching), jnp.max(ratio, initial=0.0)
-    block = jnp.minimum(owner, n - 1) // (n // groups)
+    block = group_of(jnp.minimum(owner, n - 1), n, groups)
     count = jax.ops.segment_sum(touching.astype(jnp.int32), block, num_segments=groups)
     worst = jax.ops.segment_max(ratio, block, num_segments=groups)
     return count, jnp.maximum(worst, 0.0)

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..neighbors.lists import NeighborList, _flatten_pairs
+from ..neighbors.lists import NeighborList, _flatten_pairs, group_of
 from .state import Contacts, State
 from .system import System
 
@@ -180,7 +180,7 @@ def unpack(packed: State, like: State) -> State:
     idx = jnp.transpose(nb.idx.reshape(k, m, n), (1, 0, 2))
     idx = jnp.where(idx < total, idx - off[:, :, None], n)
     lo, hi, _, n_pair = jax.vmap(lambda i: _flatten_pairs(i, p_cap))(idx)
-    wall_owner = jnp.minimum(nb.wall_p, total - 1) // n
+    wall_owner = group_of(jnp.minimum(nb.wall_p, total - 1), total, m)
     n_wall = jax.ops.segment_sum((nb.wall_p < total).astype(jnp.int32), wall_owner, m)
     kept_p, kept_w = jnp.minimum(n_pair, p_cap), jnp.minimum(n_wall, q_cap)
     wall_p = _split(nb.wall_p, kept_w, q_cap, total)

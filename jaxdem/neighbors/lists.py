@@ -272,9 +272,9 @@ def cell_reach(radius, cfg: NeighborConfig) -> float:
     return 2.0 * float(np.max(r, initial=0.0)) + cfg.skin
 
 
-def group_of(index, n: int, cfg: NeighborConfig):
-    """The block (:attr:`NeighborConfig.groups`) of particle ``index`` among ``n``."""
-    return index // (n // cfg.groups)
+def group_of(index, n: int, groups: int):
+    """Block of particle ``index`` among ``n`` split into ``groups`` (NeighborConfig.groups)."""
+    return index // (n // groups)
 
 
 def _pair_mask(pos_t, radius, body, cand, cfg, margin):
@@ -287,7 +287,7 @@ def _pair_mask(pos_t, radius, body, cand, cfg, margin):
     own = jnp.arange(n)[None, :]
     mask = (cand < n) & (cand > own) & (body[safe] != body[None, :]) & (V.norm_sq(d) < reach**2)
     if cfg.groups > 1:  # a hash collision can bring another block's particles
-        mask = mask & (group_of(safe, n, cfg) == group_of(own, n, cfg))
+        mask = mask & (group_of(safe, n, cfg.groups) == group_of(own, n, cfg.groups))
     return mask
 
 
@@ -313,7 +313,7 @@ def _candidates_cell(pos_t, cfg: NeighborConfig):
             [b / g for b, g in zip(cfg.periodic_box, cfg.grid_shape, strict=True)], pos_t.dtype
         )[:, None]
     cells = jnp.floor(pos_t / side).astype(jnp.int32)
-    group = group_of(jnp.arange(n, dtype=jnp.int32), n, cfg) if cfg.groups > 1 else 0
+    group = group_of(jnp.arange(n, dtype=jnp.int32), n, cfg.groups) if cfg.groups > 1 else 0
     keys = _cell_keys(cells, cfg, group)
     order = jnp.argsort(keys)
     offsets = jnp.stack(
