@@ -655,3 +655,24 @@ def test_grow_when_the_overflow_was_at_an_earlier_rebuild_of_the_chunk():
     assert bigger.capacity > cfg.capacity and bigger.pair_capacity > cfg.pair_capacity
     assert bigger.wall_capacity > cfg.wall_capacity and bigger.cell_capacity > cfg.cell_capacity
     assert grow(cfg, sim.state.nbrs) == cfg  # no overflow: nothing changes
+
+
+def test_an_overflowing_pair_list_grows_by_a_quarter_not_twice():
+    """A pair list a few entries too short grows 1.25x (every entry costs a contact law
+    evaluation each step); one far too short grows to its count times 1.1 plus 64."""
+    import dataclasses
+
+    from jaxdem.engine.capacity import grow
+
+    g = np.arange(7) * 0.95  # spacing inside the reach 2 r + skin = 0.99: 3 pairs a sphere
+    pos = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    sim = jd.Simulation.create(pos, 0.45, masses=1.0, material=jd.Material(k_n=1.0), dt=1e-3)
+    nbrs = sim.state.nbrs
+    count = int(nbrs.n_pairs)
+    for short, expect in ((count - 5, int(np.ceil((count - 5) * 1.25))),
+                          (count // 4, int(np.ceil(count * 1.1)) + 64)):  # fmt: skip
+        cfg = dataclasses.replace(sim.system.neighbors, pair_capacity=short)
+        over = dataclasses.replace(nbrs, overflow=np.asarray(True))
+        bigger = grow(cfg, over)
+        assert bigger.pair_capacity == expect > count
+        assert bigger.capacity == cfg.capacity and bigger.wall_capacity == cfg.wall_capacity

@@ -2,8 +2,9 @@
 
 Lists have static sizes (part of ``System``), so every change of capacity
 recompiles the step. :func:`fit` sizes them for the counts of a fresh build
-plus headroom; :func:`grow` at least doubles the ones that overflowed, so the
-number of recompilations stays logarithmic in the final size;
+plus headroom; :func:`grow` enlarges the ones that overflowed by a fixed
+factor at least (2, the pair list 1.25), so the number of recompilations
+stays logarithmic in the final size;
 :func:`resize_state` carries a state (contact history included) over to new
 capacities. ``Simulation.run`` and ``Ensemble.run`` grow and redo a chunk
 whenever a list overflowed (``jaxdem.engine.runner``).
@@ -24,6 +25,13 @@ from .state import State
 # slower than none), while an overflow only costs one reallocation.
 HEADROOM = 1.3
 PAIR_HEADROOM = 1.1
+# An overflowing list grows by at least this factor. The pair list grows by
+# less than the others for the same reason it gets less headroom: doubling it
+# when a settled bed of 1000 spheres went from 3000 to 3050 pairs left the
+# step evaluating 6000 entries, 1.3-1.8x slower than at 3450
+# (benchmarks/README.md, "Pair capacity after an overflow").
+GROWTH = 2.0
+PAIR_GROWTH = 1.25
 
 
 def _room(count, headroom, extra):
@@ -49,11 +57,12 @@ def fit(cfg: NeighborConfig, nbrs, headroom: float = HEADROOM) -> NeighborConfig
 
 
 def grow(cfg: NeighborConfig, nbrs, headroom: float = HEADROOM) -> NeighborConfig:
-    """Capacities at least doubled where ``nbrs`` overflowed, and enough for its counts.
+    """Capacities grown where ``nbrs`` overflowed, and enough for its counts.
 
-    Doubling keeps the number of reallocations (recompilations) logarithmic.
-    When a cell overflowed the other counts may be low, so the per-particle
-    and pair capacities are doubled too.
+    Each overflowing list grows by at least ``GROWTH`` (the pair list
+    ``PAIR_GROWTH``), which keeps the number of reallocations (recompilations)
+    logarithmic. When a cell overflowed the other counts may be low, so the
+    per-particle and pair capacities grow too.
     """
     sized = fit(cfg, nbrs, headroom)
     cell = int(nbrs.max_occupancy) > cfg.cell_capacity
@@ -66,13 +75,13 @@ def grow(cfg: NeighborConfig, nbrs, headroom: float = HEADROOM) -> NeighborConfi
         # with the same capacities forever).
         cell = slots = pairs = walls = True
 
-    def new(current, needed, overflowed):
-        return max(current * 2, needed) if overflowed else current
+    def new(current, needed, overflowed, factor=GROWTH):
+        return max(math.ceil(current * factor), needed) if overflowed else current
 
     return dataclasses.replace(
         cfg,
         capacity=new(cfg.capacity, sized.capacity, slots),
-        pair_capacity=new(cfg.pair_capacity, sized.pair_capacity, pairs),
+        pair_capacity=new(cfg.pair_capacity, sized.pair_capacity, pairs, PAIR_GROWTH),
         wall_capacity=new(cfg.wall_capacity, sized.wall_capacity, walls),
         cell_capacity=new(cfg.cell_capacity, sized.cell_capacity, cell),
     )
