@@ -308,3 +308,29 @@ def test_sweep_returns_one_outcome_per_value_and_plots(tmp_path):
     assert float(res.outcomes[0]) < float(res.outcomes[1])  # more damping, less energy left
     res.plot(label="KE [J]").figure.savefig(tmp_path / "sweep.png")
     assert (tmp_path / "sweep.png").stat().st_size > 0
+
+
+def test_per_member_tally_of_a_packed_list_matches_a_float_segment_max(x64):
+    """The packed tally takes the largest overlap ratio as an integer max of the float's
+    bits: same value as a float max per member, 0 for a member without contacts, and a
+    NaN still shows."""
+    from jaxdem.engine.forces import _tally
+
+    rng = np.random.default_rng(1)
+    n, groups, p = 400, 4, 900
+    owner = np.sort(rng.integers(0, 300, p))  # members 0-2 own entries, member 3 none
+    owner[-50:] = n  # empty entries (no overlap; in block 3 once clipped to n - 1)
+    ratio = rng.uniform(-0.2, 0.05, p)
+    ratio[-50:] = 0.0
+    touching = ratio > 0
+    count, worst = _tally(jnp.asarray(touching), jnp.asarray(ratio), jnp.asarray(owner), n, groups)
+    block = np.minimum(owner, n - 1) // (n // groups)
+    for g in range(groups):
+        mine = (block == g) & touching
+        assert int(count[g]) == int(np.sum(mine))
+        assert float(worst[g]) == (float(np.max(ratio[mine])) if mine.any() else 0.0)
+    assert float(worst[3]) == 0.0 and not np.signbit(float(worst[3]))
+    ratio[5] = -np.nan  # the sign bit set, as x86 produces it
+    touching[5] = True
+    _, worst = _tally(jnp.asarray(touching), jnp.asarray(ratio), jnp.asarray(owner), n, groups)
+    assert np.isnan(float(worst[block[5]]))

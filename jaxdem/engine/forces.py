@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax import Array
+from jax import Array, lax
 
 from .._errors import InputError
 from ..gravity.field import gravity_accelerations, point_mass_field
@@ -99,8 +99,15 @@ def _tally(touching, ratio, owner, n: int, groups: int):
         return jnp.sum(touching), jnp.max(ratio, initial=0.0)
     block = group_of(jnp.minimum(owner, n - 1), n, groups)
     count = jax.ops.segment_sum(touching.astype(jnp.int32), block, num_segments=groups)
-    worst = jax.ops.segment_max(ratio, block, num_segments=groups)
-    return count, jnp.maximum(worst, 0.0)
+    # The largest ratio as the largest bit pattern: non-negative floats order
+    # like their integer bits, and XLA:CPU's integer scatter-max is ~4x faster
+    # than its float one (0.069 against 0.28 ms for 60000 entries into 16; it
+    # was 8% of the packed 16-member step). A NaN becomes the positive one, the
+    # largest pattern, so it still propagates; an empty block gives 0.
+    ratio = jnp.where(ratio == ratio, ratio, jnp.nan)
+    bits = jnp.dtype(f"int{8 * ratio.dtype.itemsize}")
+    worst = jax.ops.segment_max(lax.bitcast_convert_type(ratio, bits), block, num_segments=groups)
+    return count, lax.bitcast_convert_type(jnp.maximum(worst, 0), ratio.dtype)
 
 
 def pair_forces(
