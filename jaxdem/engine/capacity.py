@@ -28,7 +28,7 @@ PAIR_HEADROOM = 1.1
 # An overflowing list grows by at least this factor. The pair list grows by
 # less than the others for the same reason it gets less headroom: doubling it
 # when a settled bed of 1000 spheres went from 3000 to 3050 pairs left the
-# step evaluating 6000 entries, 1.3-1.8x slower than at 3450
+# step evaluating 6000 entries, 1.1-1.9x slower than at 3450
 # (benchmarks/README.md, "Pair capacity after an overflow").
 GROWTH = 2.0
 PAIR_GROWTH = 1.25
