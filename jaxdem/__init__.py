@@ -40,6 +40,7 @@ _EXPORTS = {
     "run": "engine.runner",
     "advance": "engine.runner",
     "trajectory": "engine.runner",
+    "jit": "engine.compiler",
     # ensembles, gradients, calibration
     "Ensemble": "engine.ensemble",
     "set_param": "engine.ensemble",
@@ -138,6 +139,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs
         PrecisionWarning,
         SimulationError,
     )
+    from .engine.compiler import jit
     from .engine.ensemble import Ensemble, Sweep, get_param, set_param, sweep
     from .engine.integrate import impulse_step, step
     from .engine.runner import advance, run, trajectory

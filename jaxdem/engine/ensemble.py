@@ -25,7 +25,6 @@ self-gravity), and ``"vmap"`` otherwise and on other backends.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Callable, Sequence
 
 import equinox as eqx
@@ -36,6 +35,7 @@ import numpy as np
 from .._errors import InputError, SimulationError
 from . import packing
 from .capacity import resize_state
+from .compiler import jit
 from .runner import (
     _check_multiple,
     _every,
@@ -291,7 +291,7 @@ class Ensemble(eqx.Module):
         return f"Ensemble(M={self.size}, N={self.state.n}, walls={walls})"
 
 
-@functools.partial(jax.jit, static_argnums=(3, 4, 5))
+@jit(static_argnums=(3, 4, 5))
 def _ensemble_evolve(state, params, system, n_steps, segment, throw=True):
     every = _every(system) if segment else None
 
@@ -302,7 +302,7 @@ def _ensemble_evolve(state, params, system, n_steps, segment, throw=True):
     return jax.vmap(one, axis_name=system.ensemble_axis)(state, params)
 
 
-@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5))
+@jit(static_argnums=(2, 3, 4, 5))
 def _packed_evolve(state, params, system, n_steps, segment, throw=True):
     every = _every(system) if segment else None
     packed = packing.pack(state)

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .compiler import jit
 from .forces import Particles, gravity_field, pair_forces, wall_forces
 from .integrate import impulse_step
 from .system import resolved
@@ -30,7 +31,7 @@ def _finite(state) -> bool:
     return all(bool(np.isfinite(np.asarray(getattr(state, f))).all()) for f, _ in _QUANTITIES)
 
 
-_step = jax.jit(impulse_step)
+_step = jit(impulse_step)
 
 
 def first_nonfinite_step(sim, max_units: int):

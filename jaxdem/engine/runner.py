@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import functools
 import warnings
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -18,6 +17,7 @@ import numpy as np
 
 from .._errors import InputError, NonFiniteError, OverlapError, OverlapWarning
 from .capacity import grow, resize_state
+from .compiler import jit
 from .faults import describe_nonfinite, first_nonfinite_step
 from .integrate import impulse_step
 from .system import resolved
@@ -129,7 +129,7 @@ def checked(state):
     return eqx.error_if(state, ~finite, NONFINITE_MESSAGE)
 
 
-@functools.partial(jax.jit, static_argnames=("n_steps", "every", "observe", "segment", "throw"))
+@jit(static_argnames=("n_steps", "every", "observe", "segment", "throw"))
 def _evolve_jit(state, params, system, n_steps, every=None, observe=None, segment=0, throw=True):
     state, obs = _evolve(
         state, params, system, n_steps, every=every, observe=observe, segment=segment
@@ -167,7 +167,7 @@ def _specialized(sim: Simulation, n_steps: int):
         def chunk(state):
             return _scan(state, params, system, n_steps)
 
-        fn = _SPECIALIZED[key] = jax.jit(chunk)
+        fn = _SPECIALIZED[key] = jit(chunk)
         while len(_SPECIALIZED) > _SPECIALIZED_MAX:
             _SPECIALIZED.popitem(last=False)
     else:

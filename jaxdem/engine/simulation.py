@@ -28,6 +28,7 @@ from ..physics.rigid import RotationSolver, quat_rotate
 from ..physics.walls import Walls, no_walls
 from . import checks
 from .capacity import HEADROOM, fit, grow
+from .compiler import jit
 from .forces import accelerations, body_forces, gravity_field, inline_field
 from .integrate import impulse_step, initial_history
 from .state import Diagnostics, State
@@ -647,7 +648,7 @@ _build_jit = jax.jit(nb.build, static_argnums=3)
 # Compiled, so its (K, K, N) matches are fused rather than held (op by op they
 # raised the peak memory of creating 3.4e5 spheres by a third).
 _remap_jit = jax.jit(nb.remap_history, static_argnums=4)
-_step_jit = jax.jit(impulse_step)
+_step_jit = jit(impulse_step)
 
 
 @jax.jit

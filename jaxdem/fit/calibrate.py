@@ -33,6 +33,7 @@ import numpy as np
 import optax
 
 from .._errors import InputError
+from ..engine.compiler import jit
 
 __all__ = [
     "calibrate",
@@ -311,7 +312,7 @@ def calibrate(
     # weakly typed), so the first step's compilation serves all the others.
     shapes = jax.eval_shape(iterate, u, opt_state)[1]
     opt_state = jax.tree.map(lambda x, s: jnp.asarray(x, s.dtype), opt_state, shapes)
-    iterate = jax.jit(iterate)
+    iterate = jit(iterate)
 
     def as_floats(u):
         return {k: float(v) for k, v in physical(u).items()}
@@ -389,7 +390,7 @@ def _gauss_newton_covariance(residuals_of, p_opt, names, loss, m, *, sigma_given
         return residuals_of({k: v[i] for i, k in enumerate(names)}).ravel()
 
     jacobian = (lambda v: _value_and_jacfwd(r_of, v)[1]) if forward else jax.jacrev(r_of)
-    jac = jax.jit(jacobian)(vec)
+    jac = jit(jacobian)(vec)
     jac = np.asarray(jac, np.float64)
     h = jac.T @ jac
     dof = m - len(names)

@@ -26,6 +26,7 @@ import optax
 
 from .. import shapes as _shapes
 from .._errors import InputError
+from ..engine.compiler import jit
 from ..engine.ensemble import _CAPACITIES, Ensemble, set_param
 from ..engine.runner import trajectory
 from ..engine.simulation import Simulation
@@ -122,7 +123,7 @@ def rebound_case(
 
     # The experiment: one drop, `bounces` rebounds.
     measured = np.asarray(
-        jax.jit(lambda: apexes(_with(sim, {"e_n": e_n}), steps_for(bounces, drop), bounces))()
+        jit(lambda: apexes(_with(sim, {"e_n": e_n}), steps_for(bounces, drop), bounces))()
     )
     starts = jnp.asarray(np.concatenate([[drop], measured[:-1]]), sim.state.pos.dtype)
     one = steps_for(1, drop)
@@ -187,7 +188,7 @@ def runout_case(
         return trajectory(_with(sim, p), n_steps, observe, every=every)[1]
 
     truth = {"mu_s": mu_s, "mu_r": mu_r}
-    measured = np.asarray(jax.jit(model)(truth))
+    measured = np.asarray(jit(model)(truth))
     start = {k: v * (1 + o) for (k, v), o in zip(truth.items(), offset, strict=True)}
     return Case(
         name="runout",
