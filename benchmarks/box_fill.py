@@ -82,13 +82,14 @@ def aggregate_ms(sim, repeats: int, dt: float = DT) -> float:
 
     import jax
 
+    import jaxdem as jd
     from jaxdem.internal import body_sums, member_motion, rotate_bodies
 
     st, sy = sim.state, sim.system
     b = st.bodies
     n_inner = 50
 
-    @jax.jit
+    @jd.jit
     def ops(bodies):
         def body(bb, _):
             torque = None if sy.rotation.method == "splitting" else bb.torque
@@ -124,6 +125,7 @@ def _timed(fn, repeats):
 def measure(sim, steps: int, warm: int, repeats: int) -> dict:
     import jax
 
+    import jaxdem as jd
     from jaxdem import advance
     from jaxdem.internal import accelerations, build_neighbors, compiled_chunk, remap_history
 
@@ -147,7 +149,7 @@ def measure(sim, steps: int, warm: int, repeats: int) -> dict:
     st, pa, sy = sim.state, sim.params, sim.system
     n_inner = max(steps // 10, 10)
 
-    @jax.jit
+    @jd.jit
     def forces_only(state):
         def body(s, _):
             pos = s.pos + 1e-12  # moves, so nothing is hoisted out of the loop
@@ -158,7 +160,7 @@ def measure(sim, steps: int, warm: int, repeats: int) -> dict:
 
         return jax.lax.scan(body, state, None, length=n_inner)[0].vel
 
-    @jax.jit
+    @jd.jit
     def rebuild(state):
         fresh = build_neighbors(
             state.pos,

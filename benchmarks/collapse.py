@@ -46,6 +46,7 @@ def main():
 
     import jax
 
+    import jaxdem as jd
     from jaxdem.internal import compiled_chunk, contact_forces, gravity_field
 
     t0 = time.perf_counter()
@@ -64,13 +65,13 @@ def main():
     step_wall, step_cpu = _timed(lambda: run_path(sim, steps).state.pos, repeats)
     st, pa, sy = sim.state, sim.params, sim.system
 
-    grav = jax.jit(lambda s: gravity_field(s, pa, sy))
+    grav = jd.jit(lambda s: gravity_field(s, pa, sy))
     jax.block_until_ready(grav(st))
     g_wall, _ = _timed(lambda: grav(st), repeats)
 
     n_inner = 10
 
-    @jax.jit
+    @jd.jit
     def contacts_only(state):
         def body(s, _):
             pos = s.pos + 1e-9  # moves, so nothing is hoisted out of the loop

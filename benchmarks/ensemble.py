@@ -90,7 +90,7 @@ def main():
     cfg = ens_all.system.neighbors
     sims_all = [ens_all.member(i) for i in range(max(sizes))]
     setup_s = time.perf_counter() - t_setup
-    single = jax.jit(lambda s: jd.advance(s, steps).state.pos)
+    single = jd.jit(lambda s: jd.advance(s, steps).state.pos)  # the options the ensemble gets
     seq_t = time_fn(lambda: single(sims_all[0]), repeats=repeats)["median_s"]
     plain_ratio = None
     for m in sizes:
@@ -125,7 +125,7 @@ def main():
         )  # jax.vmap without the ensemble-wide rebuild decision
         from jaxdem.internal import scan_steps
 
-        plain_fn = jax.jit(jax.vmap(lambda s, p: scan_steps(s, p, plain.system, steps).pos))
+        plain_fn = jd.jit(jax.vmap(lambda s, p: scan_steps(s, p, plain.system, steps).pos))
         t_plain = time_fn(lambda: plain_fn(plain.state, plain.params), repeats=repeats)
         plain_ratio = t_plain["median_s"] / rows[-1]["vmap_s"]
     emit({

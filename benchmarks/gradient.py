@@ -73,7 +73,7 @@ def main():
     x0 = {"e_n": jnp.asarray(0.5, dtype), "mu_s": jnp.asarray(0.4, dtype), "vel": sim.state.vel}
 
     def temp_mb(fn):
-        compiled = jax.jit(fn).lower(x0).compile()
+        compiled = jd.jit(fn).lower(x0).compile()  # jaxdem's XLA options, as users should
         return compiled.memory_analysis().temp_size_in_bytes / 2**20, compiled
 
     rows = []

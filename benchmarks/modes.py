@@ -41,7 +41,7 @@ def one(settle: int, repeats: int, dtype) -> dict:
     settings = scenario.settings(n=1000, seed=0)
     settings["dtype"] = dtype
     sim = scenario.build(settings).run(settle, progress=False)
-    run = jax.jit(lambda s: jd.advance(s, STEPS).state.pos)
+    run = jd.jit(lambda s: jd.advance(s, STEPS).state.pos)
     jax.block_until_ready(run(sim))
     times = []
     for _ in range(repeats):

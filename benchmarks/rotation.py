@@ -36,6 +36,7 @@ def tumbling_errors(method: str, steps: int = 10_000) -> dict:
     import jax
     import jax.numpy as jnp
 
+    import jaxdem as jd
     from jaxdem.internal import RotationSolver, quat_rotate, rotate_bodies
 
     inertia = jnp.asarray([[1.0, 2.0, 3.0]]) * 1e-9  # kg m^2, grain-sized
@@ -44,7 +45,7 @@ def tumbling_errors(method: str, steps: int = 10_000) -> dict:
     solver = RotationSolver(method=method)
     torque = None if method == "splitting" else jnp.zeros_like(w0)
 
-    @jax.jit
+    @jd.jit
     def run(q, w):
         def body(c, _):
             return rotate_bodies(*c, torque, inertia, DT, solver), None

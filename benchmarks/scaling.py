@@ -131,6 +131,7 @@ def one(n: int, chunk: int, repeats: int, dtype_name: str) -> dict:
     dtype = apply_dtype(dtype_name)
     import jax
 
+    import jaxdem as jd
     from jaxdem.internal import build_neighbors, compiled_chunk, remap_history
 
     jax.block_until_ready(jax.numpy.zeros(1) + 1)  # the runtime up, before any system
@@ -171,7 +172,7 @@ def one(n: int, chunk: int, repeats: int, dtype_name: str) -> dict:
 
     st, pa, sy = sim.state, sim.params, sim.system
 
-    @jax.jit
+    @jd.jit
     def rebuild(state):
         fresh = build_neighbors(
             state.pos, state.radius, state.body, sy.neighbors,
