@@ -123,6 +123,18 @@ def test_gradient_through_the_packed_layout_equals_the_vmap_one(x64):
     np.testing.assert_allclose(g_packed, g_vmap, rtol=1e-10, atol=1e-14)
 
 
+def test_one_member_steps_packed_as_with_vmap(x64):
+    """``layout="packed"`` with one member (a plain system, scalar tallies) works and
+    agrees with the vmap layout."""
+    ens = jd.Ensemble.stack([_shaken_aggregates(0)]).advance(500, layout="vmap")
+    a, b = ens.advance(300, layout="vmap"), ens.advance(300, layout="packed")
+    np.testing.assert_allclose(b.state.pos, a.state.pos, rtol=0, atol=1e-14)
+    assert b.state.diagnostics.n_pair_contacts.shape == (1,)
+    np.testing.assert_array_equal(
+        b.state.diagnostics.n_pair_contacts, a.state.diagnostics.n_pair_contacts
+    )
+
+
 def test_pack_then_unpack_gives_back_the_ensemble(x64):
     """Lists, contact history and per-body arrays survive packing member for member."""
     from jaxdem.engine import packing

@@ -162,10 +162,12 @@ def pack(state: State) -> State:
     per_particle = {name: _flat(getattr(state, name)) for name in _per_particle(state)}
     shared = {f: None if getattr(state, f) is None else getattr(state, f)[0] for f in _SHARED}
     bodies = None if state.bodies is None else jax.tree.map(_flat, state.bodies)
+    # One member packs into a plain system (groups = 1): its tallies are scalars.
+    diagnostics = jax.tree.map(lambda d: d[0], state.diagnostics) if m == 1 else state.diagnostics
     return dataclasses.replace(
         state, **per_particle, **shared, bodies=bodies,
         body=_flat(state.body + _member_offsets(m, nbodies)),
-        nbrs=lists, contacts=contacts,
+        nbrs=lists, contacts=contacts, diagnostics=diagnostics,
     )  # fmt: skip
 
 
@@ -215,8 +217,10 @@ def unpack(packed: State, like: State) -> State:
         for f in _SHARED
     }
     bodies = None if like.bodies is None else jax.tree.map(rows, packed.bodies, like.bodies)
+    shape_as = lambda d, x: d.reshape(x.shape)  # noqa: E731 (one member: scalars to (1,))
+    diagnostics = jax.tree.map(shape_as, packed.diagnostics, like.diagnostics)
     return dataclasses.replace(
         like, **per_particle, **shared, bodies=bodies,
         body=packed.body.reshape(m, n) - _member_offsets(m, nbodies),
-        nbrs=lists, contacts=contacts, diagnostics=packed.diagnostics,
+        nbrs=lists, contacts=contacts, diagnostics=diagnostics,
     )  # fmt: skip
