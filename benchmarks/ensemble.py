@@ -90,7 +90,10 @@ def main():
     cfg = ens_all.system.neighbors
     sims_all = [ens_all.member(i) for i in range(max(sizes))]
     setup_s = time.perf_counter() - t_setup
-    single = jd.jit(lambda s: jd.advance(s, steps).state.pos)  # the options the ensemble gets
+    # What a user runs one member at a time: ``jd.advance`` called directly, so the
+    # rolling and twisting switches follow the (concrete) parameters. Inside a
+    # ``jax.jit`` wrapper they would be traced and both terms on: 1.4-2x slower.
+    single = lambda s: jd.advance(s, steps).state.pos  # noqa: E731
     seq_t = time_fn(lambda: single(sims_all[0]), repeats=repeats)["median_s"]
     plain_ratio = None
     for m in sizes:
