@@ -9,7 +9,7 @@ from jaxdem.engine import compiler
 
 def _settled_pile():
     rng = np.random.default_rng(3)
-    g = np.arange(5) * 0.0021
+    g = np.arange(4) * 0.00201  # 10 um gaps
     pos = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3) + 0.002
     pos = pos + rng.uniform(-2e-5, 2e-5, pos.shape)
     mat = jd.Material(k_n=2e3, mu_s=0.5, mu_r=0.1)
@@ -22,22 +22,19 @@ def _settled_pile():
 
 def test_the_options_reach_the_compiled_step_and_change_no_bit():
     """The step compiled with and without the options: fewer copies in the compiled
-    program (283 against 365 when written), and the same bits after 600 steps of a pile
-    in contact (copy insertion changes no arithmetic)."""
+    program, and the same bits after 200 steps of a pile in contact (copy insertion
+    changes no arithmetic)."""
     import re
 
     import jax
 
     assert compiler.options() == compiler.OPTIONS  # this jaxlib knows them
     sim = _settled_pile()
-    fn = lambda s: jd.advance(s, 600).state  # noqa: E731
-    with_opts = jd.jit(fn)
-    copies = [
-        len(re.findall(r"= \S+ copy\(", f.lower(sim).compile().as_text()))
-        for f in (with_opts, jax.jit(fn))
-    ]
+    fn = lambda s: jd.advance(s, 200).state  # noqa: E731
+    compiled = [f.lower(sim).compile() for f in (jd.jit(fn), jax.jit(fn))]
+    copies = [len(re.findall(r"= \S+ copy\(", c.as_text())) for c in compiled]
     assert copies[0] < 0.9 * copies[1], copies
-    a, b = with_opts(sim), jax.jit(fn)(sim)
+    a, b = (c(sim) for c in compiled)
     assert int(np.sum(np.asarray(a.diagnostics.n_pair_contacts))) > 0
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

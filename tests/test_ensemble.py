@@ -125,14 +125,25 @@ def test_gradient_through_the_packed_layout_equals_the_vmap_one(x64):
 
 def test_one_member_steps_packed_as_with_vmap(x64):
     """``layout="packed"`` with one member (a plain system, scalar tallies) works and
-    agrees with the vmap layout."""
-    ens = jd.Ensemble.stack([_shaken_aggregates(0)]).advance(500, layout="vmap")
-    a, b = ens.advance(300, layout="vmap"), ens.advance(300, layout="packed")
+    agrees with the vmap layout (eight spheres dropped on a floor, in contact)."""
+    g = (np.arange(2) * 0.0025)[:, None]
+    pos = np.concatenate([np.hstack([g * [1, 0], np.full((2, 1), z)]) for z in (0.00101, 0.00302)])
+    pos = np.concatenate([pos, pos + [0, 0.0025, 0]])  # two layers 10 um apart, 10 um up
+    mat = jd.Material(k_n=2e3, e_n=0.1, mu_s=0.5)
+    sim = jd.Simulation.create(
+        pos, 0.001, density=2500.0, material=mat, walls=jd.plane((0, 0, 0), (0, 0, 1), mat),
+        gravity=(0, 0, -9.81), dt=3e-6, velocities=np.tile([0.0, 0.0, -0.05], (8, 1)),
+    )  # fmt: skip
+    ens = jd.Ensemble.stack([sim]).advance(100, layout="vmap")
+    a, b = ens.advance(100, layout="vmap"), ens.advance(100, layout="packed")  # in contact
     np.testing.assert_allclose(b.state.pos, a.state.pos, rtol=0, atol=1e-14)
-    assert b.state.diagnostics.n_pair_contacts.shape == (1,)
-    np.testing.assert_array_equal(
-        b.state.diagnostics.n_pair_contacts, a.state.diagnostics.n_pair_contacts
-    )
+    assert b.state.diagnostics.n_wall_contacts.shape == (1,)
+    assert int(a.state.diagnostics.n_wall_contacts[0]) == 4
+    assert int(a.state.diagnostics.n_pair_contacts[0]) >= 1
+    for name in ("n_pair_contacts", "n_wall_contacts", "max_overlap"):
+        np.testing.assert_array_equal(
+            getattr(b.state.diagnostics, name), getattr(a.state.diagnostics, name)
+        )
 
 
 def test_pack_then_unpack_gives_back_the_ensemble(x64):
