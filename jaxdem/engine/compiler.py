@@ -8,8 +8,8 @@ and ``xla_cpu_copy_insertion_use_region_analysis`` lets it prove more of
 those copies away region by region. The option changes no arithmetic (the
 results are bit for bit the same; ``tests/test_compiler.py``). Measured on
 this project's 2-core CPU (benchmarks/README.md, "XLA options"): the settled
-6400-sphere box fill 8-9% faster, the 64-sphere forward run and its gradient
-17-20% faster.
+6400-sphere box fill 7-9% faster, the 64-sphere forward run and its gradient
+15-20% faster.
 
 :func:`jit` is ``jax.jit`` with these options, decided lazily: on the first
 call the options are tried on a trivial function, and a jaxlib that does not
