@@ -42,13 +42,15 @@ def options() -> dict:
     return dict(OPTIONS)
 
 
+try:
+    from jax._src.core import trace_state_clean
+except ImportError:  # the private name moved: assume traced (plain jax.jit, always safe)
+    trace_state_clean = None
+
+
 def _tracing() -> bool:
     """Whether a transformation (an outer ``jit``, ``grad``, ``vmap``) is tracing us."""
-    try:
-        from jax._src.core import trace_state_clean
-    except ImportError:  # the private name moved: assume traced (plain jax.jit, always safe)
-        return True
-    return not trace_state_clean()
+    return trace_state_clean is None or not trace_state_clean()
 
 
 class _Jit:
