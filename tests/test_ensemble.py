@@ -53,14 +53,33 @@ def _shaken_aggregates(seed, dtype=np.float64):
     )  # fmt: skip
 
 
+def _assert_pack_then_unpack_gives_back(state):
+    """Lists, contact history and per-body arrays survive packing member for member."""
+    from jaxdem.engine import packing
+
+    back = packing.unpack(packing.pack(state), state)
+    same = ("idx", "lo", "hi", "wall_p", "wall_w", "ref_pos", "n_pairs", "n_wall_pairs")
+    for name in same:
+        np.testing.assert_array_equal(getattr(back.nbrs, name), getattr(state.nbrs, name))
+    for a, b in zip(jax.tree.leaves(back.contacts), jax.tree.leaves(state.contacts), strict=True):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(jax.tree.leaves(back.bodies), jax.tree.leaves(state.bodies), strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(back.body, state.body)
+    assert int(np.sum(np.asarray(state.nbrs.n_pairs))) > 0
+
+
 def test_packed_layout_steps_each_member_as_the_vmap_layout_does(x64):
     """Aggregates, a moving wall, rolling and twisting friction: the members packed on
-    one particle axis follow the same trajectories, contacts and diagnostics."""
+    one particle axis follow the same trajectories, contacts and diagnostics; and
+    packing then unpacking an ensemble in contact gives it back bit for bit (one test,
+    so the two share their compilations)."""
     ens = jd.Ensemble.stack([_shaken_aggregates(s) for s in range(3)])
     assert ens.layout() == ("packed" if jax.default_backend() == "cpu" else "vmap")
     ens = ens.advance(1000, layout="vmap")  # into contact
     a = ens.advance(1000, layout="vmap")
     b = ens.advance(1000, layout="packed")
+    _assert_pack_then_unpack_gives_back(b.state)
     sa, sb = a.state, b.state
     assert int(np.min(sa.diagnostics.n_pair_contacts)) >= 3  # contacts at work
     assert int(np.min(sa.diagnostics.n_wall_contacts)) >= 3
@@ -133,6 +152,7 @@ def test_one_member_steps_packed_as_with_vmap(x64):
     sim = jd.Simulation.create(
         pos, 0.001, density=2500.0, material=mat, walls=jd.plane((0, 0, 0), (0, 0, 1), mat),
         gravity=(0, 0, -9.81), dt=3e-6, velocities=np.tile([0.0, 0.0, -0.05], (8, 1)),
+        model=jd.ContactModel(rolling=False, twisting=False),  # fixed: advance traces mu_r, mu_t
     )  # fmt: skip
     ens = jd.Ensemble.stack([sim]).advance(100, layout="vmap")
     a, b = ens.advance(100, layout="vmap"), ens.advance(100, layout="packed")  # in contact
@@ -144,24 +164,6 @@ def test_one_member_steps_packed_as_with_vmap(x64):
         np.testing.assert_array_equal(
             getattr(b.state.diagnostics, name), getattr(a.state.diagnostics, name)
         )
-
-
-def test_pack_then_unpack_gives_back_the_ensemble(x64):
-    """Lists, contact history and per-body arrays survive packing member for member."""
-    from jaxdem.engine import packing
-
-    ens = jd.Ensemble.stack([_shaken_aggregates(s) for s in range(3)]).advance(1000)
-    back = packing.unpack(packing.pack(ens.state), ens.state)
-    same = ("idx", "lo", "hi", "wall_p", "wall_w", "ref_pos", "n_pairs", "n_wall_pairs")
-    for name in same:
-        np.testing.assert_array_equal(getattr(back.nbrs, name), getattr(ens.state.nbrs, name))
-    packed_back = jax.tree.leaves(back.contacts)
-    for a, b in zip(packed_back, jax.tree.leaves(ens.state.contacts), strict=True):
-        np.testing.assert_array_equal(a, b)
-    for a, b in zip(jax.tree.leaves(back.bodies), jax.tree.leaves(ens.state.bodies), strict=True):
-        np.testing.assert_array_equal(a, b)
-    np.testing.assert_array_equal(back.body, ens.state.body)
-    assert int(np.sum(np.asarray(ens.state.nbrs.n_pairs))) > 0
 
 
 def test_layout_names_why_an_ensemble_cannot_be_packed():
