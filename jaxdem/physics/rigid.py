@@ -40,6 +40,7 @@ import numpy as np
 from jax import Array
 
 from .._errors import InputError
+from . import fusion as _fusion
 
 __all__ = [
     "RotationSolver",
@@ -122,16 +123,20 @@ def _rhs(t, y, args):
     return dq, dw
 
 
-def _axis_rotation(q: Array, ang: Array, inertia: Array, axis: int, h):
-    """Exact flow of ``H_k = L_k^2 / (2 I_k)`` over ``h``: a turn about principal axis ``k``.
-
-    The body turns by ``theta = h L_k / I_k`` about its axis ``k``
-    (``q <- q (cos theta/2, sin theta/2 e_k)``) and the body-frame angular
-    momentum turns by ``-theta`` about the same axis, so the space-frame
-    angular momentum is unchanged.
-    """
+def _half_turn(ang: Array, inertia: Array, axis: int, h):
+    """``cos`` and ``sin`` of half the angle ``theta = h L_k / I_k`` of a turn about axis ``k``."""
     half = 0.5 * h * ang[..., axis] / inertia[..., axis]
-    ch, sh = jnp.cos(half), jnp.sin(half)
+    return jnp.cos(half), jnp.sin(half)
+
+
+def _axis_rotation(q: Array, ang: Array, ch: Array, sh: Array, axis: int):
+    """Exact flow of ``H_k = L_k^2 / (2 I_k)``: a turn about principal axis ``k``.
+
+    The body turns by ``theta`` (``ch, sh = cos, sin of theta / 2``, from
+    :func:`_half_turn`) about its axis ``k`` (``q <- q (cos theta/2, sin
+    theta/2 e_k)``) and the body-frame angular momentum turns by ``-theta``
+    about the same axis, so the space-frame angular momentum is unchanged.
+    """
     c, s = 1.0 - 2.0 * sh * sh, 2.0 * sh * ch
     i, j = (axis + 1) % 3, (axis + 2) % 3
     comps = [None, None, None]
@@ -173,8 +178,18 @@ class FreeRotationSplitting(diffrax.AbstractSolver):
         inertia = args[1]
         h = t1 - t0
         ang = inertia * w
-        for axis, fraction in _SEQUENCE:
-            q, ang = _axis_rotation(q, ang, inertia, axis, fraction * h)
+        # One fusion boundary per sub-step (``physics/fusion.py``), holding its
+        # results and the next sub-step's cosine and sine. Without them XLA:CPU
+        # duplicates each sub-step into every consumer, so the last quaternion
+        # recomputes the whole sequence per component: 1.44 ms a step for 1600
+        # bodies against 0.09 ms (benchmarks/README.md, "Rotation staged").
+        trig = _fusion.stage(_half_turn(ang, inertia, _SEQUENCE[0][0], _SEQUENCE[0][1] * h))
+        for k, (axis, _) in enumerate(_SEQUENCE):
+            q, ang = _axis_rotation(q, ang, *trig, axis)
+            if k + 1 < len(_SEQUENCE):
+                after, fraction = _SEQUENCE[k + 1]
+                trig = _half_turn(ang, inertia, after, fraction * h)
+                q, ang, trig = _fusion.stage((q, ang, trig))
         y1 = (q, ang / inertia)
         return y1, None, dict(y0=y0, y1=y1), None, diffrax.RESULTS.successful
 
