@@ -234,3 +234,32 @@ def test_gradient_with_respect_to_mu_r_at_zero_is_not_zero(x64):
     slope = float(jax.grad(lambda mu: _distance(sim, mu, 2000))(0.0))
     one_sided = (float(_distance(sim, 1e-6, 2000)) - float(_distance(sim, 0.0, 2000))) / 1e-6
     assert slope < 0 and abs(slope / one_sided - 1) < 1e-3, (slope, one_sided)
+
+
+def test_gathered_particle_columns_differentiate_as_plain_gathers(x64):
+    """``Particles.take``'s gather (``engine/forces.py::_gather_columns``) gathers the
+    moving columns' tangents as rows: forward mode, reverse mode and ``vmap`` give
+    the derivatives of plain column gathers, with repeated indices and a column that
+    is not differentiated (a radius)."""
+    from jaxdem.engine.forces import _gather_columns
+
+    rng = np.random.default_rng(0)
+    moving = tuple(jnp.asarray(rng.normal(size=10)) for _ in range(3))
+    fixed = jnp.asarray(rng.uniform(1.0, 2.0, 10))
+    k = jnp.asarray([3, 0, 9, 3, 5, 3])
+
+    def loss(cols, gather):
+        a, b, c, r = gather((cols[0], cols[1], fixed, cols[2]), k)
+        return jnp.sum(jnp.sin(a) * r + b**2 * c)
+
+    plain = lambda cols, k: tuple(x[k] for x in cols)  # noqa: E731
+    for fn in (jax.grad, lambda f: jax.vmap(jax.grad(f))):
+        batch = moving if fn is jax.grad else tuple(jnp.stack([m, 2 * m]) for m in moving)
+        got = fn(lambda cols: loss(cols, _gather_columns))(batch)
+        want = fn(lambda cols: loss(cols, plain))(batch)
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_allclose(g, w, rtol=1e-13, atol=1e-13)
+    tangent = tuple(jnp.asarray(rng.normal(size=10)) for _ in range(3))
+    _, got = jax.jvp(lambda *cols: loss(cols, _gather_columns), moving, tangent)
+    _, want = jax.jvp(lambda *cols: loss(cols, plain), moving, tangent)
+    np.testing.assert_allclose(got, want, rtol=1e-13)

@@ -27,6 +27,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 from jax import Array, lax
+from jax.custom_derivatives import SymbolicZero
 
 from .._errors import InputError
 from ..gravity.field import gravity_accelerations, point_mass_field
@@ -79,8 +80,40 @@ class Particles(NamedTuple):
         return cls(pos, lo, v, w, state.radius, state.contact_mass, r_lo)
 
     def take(self, k) -> Particles:
-        """The particles at indices ``k`` (any shape)."""
-        return jax.tree.map(lambda c: c[k], self)
+        """The particles at indices ``k`` (any shape); see :func:`_gather_columns`."""
+        leaves, treedef = jax.tree.flatten(self)
+        return jax.tree.unflatten(treedef, list(_gather_columns(tuple(leaves), k)))
+
+
+@jax.custom_jvp
+def _gather_columns(columns, k):
+    """``c[k]`` for every column ``c``: one gather each, which XLA fuses into its consumers.
+
+    The derivative gathers the tangents of the columns that move (position,
+    velocity, spin; not radius or mass) as rows of one table, so that reverse
+    mode transposes it into one scatter-add of rows per gather instead of one
+    per column (12 for a pair end). Measured on the 64-sphere gradient of
+    ``benchmarks/gradient.py`` (2000 steps, checkpointed, alternating
+    processes): 0.49-0.58 s against 0.54-0.70 s; the forward pass is unchanged
+    (benchmarks/README.md, "One scatter of rows in the gradient").
+    """
+    return tuple(c[k] for c in columns)
+
+
+def _gather_columns_jvp(primals, tangents):
+    columns, k = primals
+    dcols, _ = tangents
+    out = _gather_columns(columns, k)
+    moving = [i for i, t in enumerate(dcols) if not isinstance(t, SymbolicZero)]
+    dout = [jnp.zeros_like(o) for o in out]
+    if moving:
+        rows = jnp.stack([dcols[i] for i in moving], axis=-1)[k]
+        for j, i in enumerate(moving):
+            dout[i] = rows[..., j]
+    return out, tuple(dout)
+
+
+_gather_columns.defjvp(_gather_columns_jvp, symbolic_zeros=True)
 
 
 def _segment(values: V3, ids, n) -> V3:
