@@ -17,7 +17,7 @@ def _settled_pile():
         pos, 0.001, density=2500.0, material=mat,
         walls=jd.box((0, 0, 0), (0.0145, 0.0145, 0.05), mat), gravity=(0, 0, -9.81), dt=3e-6,
         velocities=rng.normal(0, 0.02, pos.shape),
-        model=jd.ContactModel(rolling=True, twisting=False),  # not decided by a traced mu_t
+        model=jd.ContactModel(rolling=True, twisting=False),  # stated, not decided from params
     )  # fmt: skip
 
 

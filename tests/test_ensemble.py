@@ -152,7 +152,7 @@ def test_one_member_steps_packed_as_with_vmap(x64):
     sim = jd.Simulation.create(
         pos, 0.001, density=2500.0, material=mat, walls=jd.plane((0, 0, 0), (0, 0, 1), mat),
         gravity=(0, 0, -9.81), dt=3e-6, velocities=np.tile([0.0, 0.0, -0.05], (8, 1)),
-        model=jd.ContactModel(rolling=False, twisting=False),  # fixed: advance traces mu_r, mu_t
+        model=jd.ContactModel(rolling=False, twisting=False),  # stated, not decided from params
     )  # fmt: skip
     ens = jd.Ensemble.stack([sim]).advance(100, layout="vmap")
     a, b = ens.advance(100, layout="vmap"), ens.advance(100, layout="packed")  # in contact
