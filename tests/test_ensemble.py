@@ -166,6 +166,40 @@ def test_one_member_steps_packed_as_with_vmap(x64):
         )
 
 
+@pytest.mark.slow  # a packed and a vmap compilation, 14 s: the slow CI job
+def test_shared_traced_parameters_pack_the_members_and_match_their_own(x64):
+    """``advance(shared=)`` with a traced ``mu_s`` (under jit) runs the members packed
+    and gives what their own parameters set to that value give (spheres sliding onto
+    a floor: the friction shows)."""
+    g = (np.arange(2) * 0.0025)[:, None]
+    pos = np.hstack([g * [1, 0], np.full((2, 1), 0.00101)])
+    mat = jd.Material(k_n=2e3, e_n=0.1, mu_s=0.5)
+    sims = [
+        jd.Simulation.create(
+            pos + [0, 0.003 * k, 0], 0.001, density=2500.0, material=mat,
+            walls=jd.plane((0, 0, 0), (0, 0, 1), mat), gravity=(0, 0, -9.81), dt=3e-6,
+            velocities=np.tile([0.05 * (k + 1), 0.0, -0.05], (2, 1)),
+            model=jd.ContactModel(rolling=False, twisting=False),
+        )  # fmt: skip
+        for k in range(2)
+    ]
+    ens = jd.Ensemble.stack(sims)
+    one = ens.member(0).params
+
+    @jax.jit
+    def slide(mu):
+        shared = jd.set_param(one, "mu_s", mu)
+        assert ens.layout(shared=shared) == ens.layout()  # packed on a CPU
+        return ens.advance(200, shared=shared).state.vel
+
+    own = jd.set_param(ens.params, "mu_s", jnp.full(2, 0.2), batched=True)
+    ref = dataclasses.replace(ens, params=own).advance(200, layout="vmap").state.vel
+    np.testing.assert_allclose(slide(0.2), ref, rtol=0, atol=1e-13)
+    assert float(jnp.max(jnp.abs(slide(0.6) - ref))) > 1e-4  # mu_s acts
+    with pytest.raises(jd.InputError, match="one member's Params"):
+        ens.advance(4, shared=ens.params)
+
+
 def test_layout_names_why_an_ensemble_cannot_be_packed():
     sim = _lattice_sim(0, n=8)
     ens = jd.Ensemble.replicate(sim, e_n=[0.3, 0.6])

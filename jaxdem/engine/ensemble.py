@@ -195,12 +195,14 @@ class Ensemble(eqx.Module):
         return dataclasses.replace(self, state=state, params=params)
 
     # -- advancing ------------------------------------------------------------
-    def layout(self, layout: str | None = None) -> str:
+    def layout(self, layout: str | None = None, *, shared: Params | None = None) -> str:
         """The layout :meth:`advance` uses for ``layout`` (``None``: the faster one here).
 
         ``None`` gives ``"packed"`` on a CPU when the members can be packed
         (:func:`jaxdem.engine.packing.why_not_packed`), else ``"vmap"``. Asking
         for ``"packed"`` when they cannot raises :class:`InputError` with the reason.
+        ``shared``: the one parameter set of ``advance(shared=...)``, which
+        the members need not have in common, so their own are not compared.
         """
         if layout not in (None, "vmap", "packed"):
             raise InputError(f"layout must be None, 'vmap' or 'packed', not {layout!r}.")
@@ -208,13 +210,20 @@ class Ensemble(eqx.Module):
             layout is None and (self.size == 1 or jax.default_backend() != "cpu")
         ):
             return "vmap"
-        reason = packing.why_not_packed(self.state, self.params, self.system)
+        params = self.params if shared is None else None
+        reason = packing.why_not_packed(self.state, params, self.system)
         if reason is not None and layout == "packed":
             raise InputError(f"this ensemble cannot be packed: {reason}; use layout='vmap'.")
         return "vmap" if reason is not None else "packed"
 
     def advance(
-        self, n_steps: int, *, checkpoint=False, throw: bool = True, layout: str | None = None
+        self,
+        n_steps: int,
+        *,
+        checkpoint=False,
+        throw: bool = True,
+        layout: str | None = None,
+        shared: Params | None = None,
     ) -> Ensemble:
         """``n_steps`` steps of every member in one compiled call, with fixed capacities.
 
@@ -222,15 +231,28 @@ class Ensemble(eqx.Module):
         :func:`jaxdem.advance` (an overflow or non-finite state of any member
         raises). ``layout``: ``"vmap"``, ``"packed"`` or ``None`` (see
         :meth:`layout`); every layout gives the same trajectories to round-off.
+
+        ``shared``: one :class:`Params` (no ensemble axis) that every member
+        runs under instead of its own, e.g. ``set_param(ens.member(0).params,
+        "mu_s", x)`` for a traced ``x``. The members then differ only in their
+        states, so they pack even under ``jax.jit`` or a derivative, where
+        their own traced parameters could not be compared (common random
+        numbers: one set of initial states evaluated at several parameters).
+        The returned ensemble keeps its own parameters.
         """
         _check_multiple(n_steps, self.system)
         seg = _unit_segment(n_steps, _every(self.system), checkpoint)
-        system = resolved(self.system, self.params)
-        if self.layout(layout) == "packed":
-            first = jax.tree.map(lambda x: x[0], self.params)
+        params = self.params
+        if shared is not None:
+            _check_shared(shared, params)
+            m = self.size
+            params = jax.tree.map(lambda x: jnp.broadcast_to(x, (m,) + jnp.shape(x)), shared)
+        system = resolved(self.system, params if shared is None else shared)
+        if self.layout(layout, shared=shared) == "packed":
+            first = shared if shared is not None else jax.tree.map(lambda x: x[0], params)
             state = _packed_evolve(self.state, first, system, n_steps, seg, throw)
         else:
-            state = _ensemble_evolve(self.state, self.params, system, n_steps, seg, throw)
+            state = _ensemble_evolve(self.state, params, system, n_steps, seg, throw)
         return dataclasses.replace(self, state=state)
 
     def run(
@@ -374,6 +396,19 @@ def _difference(a: System, b: System) -> str:
         if x != y:
             return f"{f.name}: {x} vs {y}"
     return "capacities"
+
+
+def _check_shared(shared, batched) -> None:
+    """``shared`` must be one member's parameters: ``batched`` without its ensemble axis."""
+    ok = jax.tree.structure(shared) == jax.tree.structure(batched) and all(
+        tuple(jnp.shape(a)) == tuple(jnp.shape(b))[1:]
+        for a, b in zip(jax.tree.leaves(shared), jax.tree.leaves(batched), strict=True)
+    )
+    if not ok:
+        raise InputError(
+            "Ensemble.advance: shared= must be one member's Params (no ensemble axis), e.g. "
+            "set_param(ens.member(0).params, 'mu_s', value)."
+        )
 
 
 def _check_same_shapes(trees) -> None:

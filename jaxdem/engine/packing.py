@@ -56,7 +56,8 @@ def why_not_packed(state: State, params, system: System) -> str | None:
     """Why the ensemble ``(state, params)`` (leading axis M) cannot be packed, or ``None``.
 
     The parameters and clocks must be concrete (their values are compared);
-    the particles' arrays may be traced (differentiated).
+    the particles' arrays may be traced (differentiated). ``params=None``:
+    the members will run under one shared parameter set, nothing to compare.
     """
     cfg = system.neighbors
     compared = jax.tree.leaves(params) + [getattr(state, f) for f in _SHARED]
