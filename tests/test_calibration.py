@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 import jaxdem as jd
@@ -14,15 +15,16 @@ def test_transforms_round_trip(x64, bound):
         np.testing.assert_allclose(float(bound.forward(bound.inverse(p))), p, rtol=1e-12)
 
 
-def test_linear_least_squares_fit_and_covariance_match_closed_form(x64):
-    """For a linear model the fit and s^2 (A^T A)^-1 are exact."""
+@pytest.mark.parametrize("method", ["optax", "gauss-newton"])
+def test_linear_least_squares_fit_and_covariance_match_closed_form(x64, method):
+    """For a linear model the fit and s^2 (A^T A)^-1 are exact, by either method."""
     rng = np.random.default_rng(0)
     t = np.linspace(0.0, 1.0, 40)
     a = np.stack([np.ones_like(t), t], axis=1)
     y = a @ np.array([0.5, 2.0]) + 0.01 * rng.normal(size=t.size)
     fit = jd.calibrate(
         lambda p: p["c"] + p["k"] * jnp.asarray(t), y, {"c": 0.1, "k": 1.0},
-        bounds={"k": (0.0, None)}, sigma=None, max_iter=100,
+        bounds={"k": (0.0, None)}, sigma=None, max_iter=100, method=method,
     )  # fmt: skip
     coef, *_ = np.linalg.lstsq(a, y, rcond=None)
     np.testing.assert_allclose([fit.params["c"], fit.params["k"]], coef, rtol=1e-6)
@@ -33,6 +35,8 @@ def test_linear_least_squares_fit_and_covariance_match_closed_form(x64):
     np.testing.assert_allclose(fit.covariance, cov, rtol=1e-4)
     assert fit.converged and fit.loss_history[0] > fit.loss_history[-1]
     assert fit.param_history.shape[1] == 2
+    if method == "gauss-newton":  # linear in c, softplus in k's unconstrained variable
+        assert fit.iterations <= 8, fit
 
 
 def test_bad_input_is_refused_before_any_simulation():
@@ -42,6 +46,14 @@ def test_bad_input_is_refused_before_any_simulation():
         jd.calibrate(lambda p: p["e_n"], [0.5], {"e_n": 0.5}, bounds={"mu_s": (0.0, None)})
     with pytest.raises(ValueError, match="hi > lo"):
         jd.Interval(1.0, 0.0)
+    with pytest.raises(ValueError, match="method must be"):
+        jd.calibrate(lambda p: p["e_n"], [0.5], {"e_n": 0.4}, method="newton")
+    with pytest.raises(ValueError, match="takes no optimizer"):
+        jd.calibrate(
+            lambda p: p["e_n"], [0.5], {"e_n": 0.4}, method="gauss-newton", optimizer=optax.sgd(1.0)
+        )
+    with pytest.raises(ValueError, match="std_tol"):
+        jd.calibrate(lambda p: p["e_n"], [0.5], {"e_n": 0.4}, std_tol=0.3)
 
 
 def _staircase_ensemble(p):
@@ -81,6 +93,25 @@ def test_calibrate_fits_a_staircase_mean_through_finite_differences(x64):
     measured = model({k: jnp.asarray(v) for k, v in truth.items()})
     fit = jd.calibrate(model, measured, {"a": 0.52, "b": 1.05}, bounds={"a": (0.0, None)})
     assert max(fit.relative_error(truth).values()) < 0.02, fit
+
+
+def test_gauss_newton_stops_inside_the_noise_after_few_evaluations(x64):
+    """A noisy staircase mean: Gauss-Newton with std_tol stops once its next step is a
+    fraction of a standard deviation, in a few evaluations, within 2 sigma of the truth;
+    without std_tol it goes on chasing the noise."""
+    model = jd.finite_difference_model(_staircase_ensemble, rel_step=0.1)
+    truth = {"a": 0.4, "b": 1.5}
+    measured = np.asarray(model({k: jnp.asarray(v) for k, v in truth.items()}))
+    sigma = np.full(2, 0.01)
+    noisy = measured + np.array([0.004, -0.006])
+    kw = dict(bounds={"a": (0.0, None)}, sigma=sigma, method="gauss-newton")
+    fit = jd.calibrate(model, noisy, {"a": 0.52, "b": 1.05}, std_tol=0.3, **kw)
+    assert fit.converged and fit.iterations <= 4, fit
+    for k, v in truth.items():
+        assert abs(fit.params[k] - v) <= 2 * fit.std[k], fit
+    np.testing.assert_allclose(fit.residuals, (model(fit.params) - noisy) / sigma, rtol=1e-9)
+    chasing = jd.calibrate(model, noisy, {"a": 0.52, "b": 1.05}, max_iter=12, **kw)
+    assert chasing.iterations > fit.iterations
 
 
 def test_reverse_only_models_fall_back_to_reverse_mode(x64):

@@ -190,6 +190,8 @@ def calibrate(
     atol: float | None = None,
     callback: Callable[[int, dict, float], None] | None = None,
     mode: str = "auto",
+    method: str = "optax",
+    std_tol: float | None = None,
 ) -> Calibration:
     """Fit the parameters of ``model`` to ``measured`` by least squares.
 
@@ -222,6 +224,19 @@ def calibrate(
             (forward for up to 8 parameters, unless the model has a
             reverse-only piece such as the adaptive rotation solvers of
             aggregates, ``rotation="tsit5"``).
+        method: ``"optax"`` (default: ``optimizer`` steps on the loss) or
+            ``"gauss-newton"``: damped Gauss-Newton (Levenberg-Marquardt)
+            steps ``(J^T J + lambda diag(J^T J)) du = -J^T r`` from the
+            Jacobian of the residuals, one model evaluation with its
+            Jacobian per iteration and no line search. For a few parameters
+            of a nearly linear, expensive or noisy model (a
+            :func:`finite_difference_model` of ensemble means) it needs far
+            fewer model evaluations; the covariance comes from the last
+            Jacobian, without another evaluation.
+        std_tol: ``"gauss-newton"`` only: stop when every parameter's next
+            step is below ``std_tol`` standard deviations (the step is inside
+            the noise, so further evaluations cannot improve the fit);
+            ``None``: not used.
     """
     t0 = time.perf_counter()
     names = tuple(initial)
@@ -237,6 +252,14 @@ def calibrate(
             raise InputError(f"calibrate: initial {k} = {initial[k]} lies outside its bounds {tr}.")
     if mode not in ("auto", "forward", "reverse"):
         raise InputError(f"calibrate: mode must be 'auto', 'forward' or 'reverse', got {mode!r}.")
+    if method not in ("optax", "gauss-newton"):
+        raise InputError(f"calibrate: method must be 'optax' or 'gauss-newton', got {method!r}.")
+    if method == "gauss-newton" and optimizer is not None:
+        raise InputError("calibrate: method='gauss-newton' takes no optimizer; drop one of them.")
+    if std_tol is not None and not (method == "gauss-newton" and float(std_tol) > 0):
+        raise InputError(
+            f"calibrate: std_tol (got {std_tol!r}) must be > 0 and needs method='gauss-newton'."
+        )
     if isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1:
         raise InputError(f"calibrate: max_iter must be a positive integer, got {max_iter!r}.")
     measured_np = np.asarray(measured, float)
@@ -283,6 +306,75 @@ def calibrate(
         mode == "auto" and len(names) <= FORWARD_MAX and _supports_forward(residuals_u, u)
     )
 
+    atol = 100 * float(jnp.finfo(dtype).eps) if atol is None else float(atol)
+    m = int(measured.size)
+    stop = _Stop(m, atol, rtol, gtol, std_tol, int(max_iter))
+
+    def as_floats(u):
+        return {k: float(v) for k, v in physical(u).items()}
+
+    if method == "gauss-newton":
+        u, r, jac, losses, history, it, converged = _gauss_newton(
+            residuals_u, u, forward, stop, sigma_given, as_floats, callback
+        )
+        # Covariance in p from the last Jacobian in u: C_p = D C_u D, D = dp/du.
+        d = np.asarray(jax.jacfwd(lambda v: jnp.stack(list(physical(v).values())))(u), np.float64)
+        cov = d @ _covariance(jac, losses[-1], sigma_given) @ d.T
+        p_opt = physical(u)
+        r = r.reshape(measured.shape)
+    else:
+        u, losses, history, it, converged = _optax_loop(
+            residuals_u, plain_loss, u, forward, optimizer, stop, as_floats, callback
+        )
+        p_opt = physical(u)
+        r = residuals_of(p_opt)
+        losses.append(float(0.5 * jnp.sum(r**2)))
+        cov = _gauss_newton_covariance(
+            residuals_of, p_opt, names, losses[-1], r.size, sigma_given=sigma_given,
+            forward=forward,
+        )  # fmt: skip
+    std = {k: float(np.sqrt(max(cov[i, i], 0.0))) for i, k in enumerate(names)}
+    return Calibration(
+        params={k: float(v) for k, v in p_opt.items()},
+        std=std,
+        covariance=cov,
+        names=names,
+        loss_history=np.asarray(losses),
+        param_history=np.asarray([[h[k] for k in names] for h in history]),
+        residuals=np.asarray(r),
+        iterations=it,
+        converged=converged,
+        wall_s=time.perf_counter() - t0,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class _Stop:
+    """The stopping tests of :func:`calibrate` (see its arguments)."""
+
+    m: int
+    atol: float
+    rtol: float
+    gtol: float
+    std_tol: float | None
+    max_iter: int
+
+    def fits(self, loss: float) -> bool:
+        return bool(np.sqrt(2.0 * loss / self.m) <= self.atol)
+
+    def small(self, step, u) -> bool:
+        return bool(np.all(np.abs(step) <= self.rtol * np.maximum(np.abs(u), 1.0)))
+
+
+def _non_finite(it: int, where: dict):
+    return FloatingPointError(
+        f"calibrate: the loss or parameters became non-finite at iteration {it} (from "
+        f"{where}); check the model at these values or tighten the bounds."
+    )
+
+
+def _optax_loop(residuals_u, plain_loss, u, forward, optimizer, stop, as_floats, callback):
+    """``optimizer`` steps on the loss; returns ``(u, losses, history, iterations, converged)``."""
     if forward:
         # dL/du = J^T r with the Jacobian J from one batched forward-mode pass
         # (n tangents): for a few parameters this is cheaper to run and to compile
@@ -298,8 +390,6 @@ def calibrate(
         loss = plain_loss
 
     opt = optimizer if optimizer is not None else optax.lbfgs()
-    atol = 100 * float(jnp.finfo(dtype).eps) if atol is None else float(atol)
-    m = int(measured.size)
     opt_state = opt.init(u)
     value_and_grad = optax.value_and_grad_from_state(loss)
 
@@ -314,51 +404,28 @@ def calibrate(
     opt_state = jax.tree.map(lambda x, s: jnp.asarray(x, s.dtype), opt_state, shapes)
     iterate = jit(iterate)
 
-    def as_floats(u):
-        return {k: float(v) for k, v in physical(u).items()}
-
     losses, history = [], [as_floats(u)]
     converged = False
     it = 0
-    for it in range(1, max_iter + 1):
+    for it in range(1, stop.max_iter + 1):
         u_new, opt_state, value, grad = iterate(u, opt_state)
         value = float(value)
         if not np.isfinite(value) or not np.all(np.isfinite(np.asarray(u_new))):
-            raise FloatingPointError(
-                f"calibrate: the loss or parameters became non-finite at iteration {it} (from "
-                f"{history[-1]}); check the model at these values or tighten the bounds."
-            )
+            raise _non_finite(it, history[-1])
         losses.append(value)
-        step = np.abs(np.asarray(u_new) - np.asarray(u))
+        step = np.asarray(u_new) - np.asarray(u)
         u = u_new
         history.append(as_floats(u))
         if callback is not None:
             callback(it, history[-1], value)
-        small_step = np.all(step <= rtol * np.maximum(np.abs(np.asarray(u)), 1.0))
-        flat = len(losses) > 1 and abs(losses[-2] - losses[-1]) <= rtol * max(losses[-2], 1e-300)
-        fits = np.sqrt(2.0 * value / m) <= atol
-        if fits or float(jnp.linalg.norm(grad)) <= gtol or (small_step and flat):
+        flat = len(losses) > 1 and abs(losses[-2] - losses[-1]) <= stop.rtol * max(
+            losses[-2], 1e-300
+        )
+        small = stop.small(step, np.asarray(u))
+        if stop.fits(value) or float(jnp.linalg.norm(grad)) <= stop.gtol or (small and flat):
             converged = True
             break
-    p_opt = physical(u)
-    r = residuals_of(p_opt)
-    losses.append(float(0.5 * jnp.sum(r**2)))
-    cov = _gauss_newton_covariance(
-        residuals_of, p_opt, names, losses[-1], r.size, sigma_given=sigma_given, forward=forward
-    )
-    std = {k: float(np.sqrt(max(cov[i, i], 0.0))) for i, k in enumerate(names)}
-    return Calibration(
-        params={k: float(v) for k, v in p_opt.items()},
-        std=std,
-        covariance=cov,
-        names=names,
-        loss_history=np.asarray(losses),
-        param_history=np.asarray([[h[k] for k in names] for h in history]),
-        residuals=np.asarray(r),
-        iterations=it,
-        converged=converged,
-        wall_s=time.perf_counter() - t0,
-    )
+    return u, losses, history, it, converged
 
 
 def _value_and_jacfwd(f, x):
@@ -382,6 +449,68 @@ def _supports_forward(f, x) -> bool:
     return True
 
 
+def _gauss_newton(residuals_u, u, forward, stop, sigma_given, as_floats, callback):
+    """Damped Gauss-Newton (Levenberg-Marquardt) in ``u``.
+
+    One model evaluation (residuals and Jacobian) per iteration. A step that
+    raises the loss is refused and retried with more damping (``lambda``
+    times 10); an accepted one lowers it (divided by 10, to zero below 1e-6).
+    Returns ``(u, r, J, losses, history, iterations, converged)`` at the last
+    accepted point.
+    """
+    if forward:
+        evaluate = jit(lambda v: _value_and_jacfwd(residuals_u, v))
+    else:
+        evaluate = jit(lambda v: (residuals_u(v), jax.jacrev(residuals_u)(v)))
+
+    def at(v, it):
+        r, jac = (np.asarray(x, np.float64) for x in evaluate(v))
+        loss = 0.5 * float(r @ r)
+        if not (np.isfinite(loss) and np.all(np.isfinite(jac))):
+            raise _non_finite(it, as_floats(v))
+        return r, jac, loss
+
+    r, jac, loss = at(u, 0)
+    losses, history = [loss], [as_floats(u)]
+    lam, converged, it = 0.0, False, 0
+    while it < stop.max_iter:
+        h, g = jac.T @ jac, jac.T @ r
+        if stop.fits(loss) or float(np.linalg.norm(g)) <= stop.gtol:
+            converged = True
+            break
+        du = -np.linalg.pinv(h + lam * np.diag(np.diag(h))) @ g
+        u_np = np.asarray(u, np.float64)
+        if stop.std_tol is not None:
+            std_u = np.sqrt(np.maximum(np.diag(_covariance(jac, loss, sigma_given)), 0.0))
+            inside = np.all(np.abs(du) <= stop.std_tol * std_u)
+        else:
+            inside = False
+        if inside or stop.small(du, u_np):
+            converged = True
+            break
+        it += 1
+        trial = jnp.asarray(u_np + du, u.dtype)
+        r_new, jac_new, loss_new = at(trial, it)
+        if loss_new > loss:
+            lam = max(10.0 * lam, 1e-3)
+            continue
+        u, r, jac, loss = trial, r_new, jac_new, loss_new
+        lam = lam / 10.0 if lam > 1e-6 else 0.0
+        losses.append(loss)
+        history.append(as_floats(u))
+        if callback is not None:
+            callback(it, history[-1], loss)
+    return u, r, jac, losses, history, it, converged
+
+
+def _covariance(jac, loss: float, sigma_given: bool) -> np.ndarray:
+    """``s^2 (J^T J)^-1`` (pseudo-inverse if singular), ``s^2 = 2 L / (m - n)`` without sigma."""
+    jac = np.asarray(jac, np.float64)
+    m, n = jac.shape
+    s2 = 2.0 * loss / (m - n) if (not sigma_given and m > n) else 1.0
+    return s2 * np.linalg.pinv(jac.T @ jac)
+
+
 def _gauss_newton_covariance(residuals_of, p_opt, names, loss, m, *, sigma_given, forward=True):
     """``s^2 (J^T J)^-1`` with ``J = d r / d p`` at the optimum (pseudo-inverse if singular)."""
     vec = jnp.stack([p_opt[k] for k in names])
@@ -390,12 +519,7 @@ def _gauss_newton_covariance(residuals_of, p_opt, names, loss, m, *, sigma_given
         return residuals_of({k: v[i] for i, k in enumerate(names)}).ravel()
 
     jacobian = (lambda v: _value_and_jacfwd(r_of, v)[1]) if forward else jax.jacrev(r_of)
-    jac = jit(jacobian)(vec)
-    jac = np.asarray(jac, np.float64)
-    h = jac.T @ jac
-    dof = m - len(names)
-    s2 = 2.0 * loss / dof if (not sigma_given and dof > 0) else 1.0
-    return s2 * np.linalg.pinv(h)
+    return _covariance(jit(jacobian)(vec), loss, sigma_given)
 
 
 def finite_difference_model(batched_model: Callable[[dict], jax.Array], rel_step: float = 0.1):
