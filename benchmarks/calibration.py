@@ -11,12 +11,13 @@ relative error over all recovered parameters.
   sliding then rolling to rest -> ``mu_s``, ``mu_r``;
 - (c) ``repose``: mean height and spread of the heaps of collapsed columns
   of tetrahedral aggregates, averaged over ``--members`` random columns (and
-  as many independent "experiment" columns) -> ``mu_s``. Its precision is
-  statistical; the case reports ``members_for_goal``, the ensemble size at
-  which two standard deviations would fit inside the 2% goal
-  (``members * (2 std / (0.02 mu_s))^2``).
+  ``--experiments`` independent "experiment" columns, default twice as
+  many) -> ``mu_s``, fitted by Gauss-Newton. Its precision is statistical;
+  the case reports ``members_for_goal``, the model's ensemble size at which
+  two standard deviations would fit inside the 2% goal with the same ratio
+  of experiment to model columns (``members * (2 std / (0.02 mu_s))^2``).
 
-    python benchmarks/calibration.py [--quick] [--cases rebound,runout,repose] [--members 32]
+    python benchmarks/calibration.py [--quick] [--cases rebound,runout,repose] [--members 480]
 """
 
 from __future__ import annotations
@@ -33,26 +34,36 @@ def main():
         "--members",
         type=int,
         default=None,
-        help="repose: columns per ensemble (default 32; 8 quick)",
+        help="repose: model columns (default 480; 8 quick)",
+    )
+    parser.add_argument(
+        "--experiments", type=int, default=None, help="repose: experiment columns (2 x members)"
     )
     args = parser.parse_args()
     dtype = apply_dtype(args.dtype)
     import jaxdem as jd
 
-    members = args.members or (8 if args.quick else 32)
+    members = args.members or (8 if args.quick else 480)
+    t_start = time.perf_counter()
+
+    def report(it, params, loss):
+        print(f"  iteration {it}: {params} loss {loss:.4g} ({time.perf_counter() - t_start:.0f} s)")
+
     builders = {
         "rebound": lambda: jd.rebound_case(bounces=3 if args.quick else 4, dtype=dtype),
         "runout": lambda: jd.runout_case(
             duration=0.6 if args.quick else 0.8, samples=60 if args.quick else 80, dtype=dtype
         ),
-        "repose": lambda: jd.repose_case(members=members, dtype=dtype),
+        "repose": lambda: jd.repose_case(
+            members=members, experiments=args.experiments, dtype=dtype
+        ),
     }
     results = {}
     for name in args.cases.split(","):
         t0 = time.perf_counter()
         case = builders[name]()
         setup = time.perf_counter() - t0
-        fit = case.calibrate()
+        fit = case.calibrate(callback=report)
         err = fit.relative_error(case.truth)
         results[name] = {
             "truth": case.truth,
@@ -68,6 +79,10 @@ def main():
         }
         if name == "repose":
             results[name]["members"] = members
+            results[name]["experiments"] = args.experiments or 2 * members
+            # Gauss-Newton: the start and one per iteration, each at 3 values of mu_s.
+            results[name]["model_evaluations"] = fit.iterations + 1
+            results[name]["total_s"] = round(setup + fit.wall_s, 2)
             results[name]["describe"] = case.describe
             results[name]["members_for_goal"] = int(
                 members * (2 * fit.std["mu_s"] / (0.02 * case.truth["mu_s"])) ** 2

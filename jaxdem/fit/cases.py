@@ -22,7 +22,6 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from .. import shapes as _shapes
 from .._errors import InputError
@@ -202,10 +201,6 @@ def runout_case(
     )
 
 
-def _noisy_lbfgs():
-    return optax.lbfgs(linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=4))
-
-
 def _column(shape: _shapes.Shape, grid: tuple, seed: int) -> np.ndarray:
     """Member centres of a ``grid = (nx, ny, nz)`` column of randomly turned ``shape``s.
 
@@ -249,43 +244,55 @@ def repose_case(
     A column of ``grid`` randomly turned ``shape`` aggregates (5 mm member
     spheres, 2500 kg/m^3, ``k_n`` = 5e4 N/m so that overlaps stay below 3%,
     ``e_n`` = 0.1) collapses onto a floor and settles for ``steps`` steps of
-    0.05 ms (by 0.5 s no grain moves faster than 3 cm/s; the step is within the
-    stability limit of the lightest rigid contact, see jaxdem.engine.checks). The friction
-    coefficient (grains and floor) sets how far the column spreads. The
-    measurement is the mean over ``experiments`` random columns (default
-    ``members``) of the settled heap's mean grain height and RMS radius;
-    ``sigma`` is its standard error, combined with the model's own.
+    0.05 ms (by 0.5 s the heap's shape has stopped changing; the step is
+    within the stability limit of the lightest rigid contact, see
+    jaxdem.engine.checks). The friction coefficient (grains and floor) sets
+    how far the column spreads. The measurement is the mean over
+    ``experiments`` random columns (default ``2 * members``) of the settled
+    heap's mean grain height and RMS radius; ``sigma`` is its standard
+    error, combined with the model's own.
 
-    The model is the same mean over ``members`` other random columns (an
-    :class:`Ensemble`), so model and "experiment" differ by sampling noise,
-    as a real measurement would. A single heap is useless for gradients:
-    its shape is a staircase in ``mu_s`` (flat while the contacts stick, a
-    jump where one slips; see docs/gradients.md), so the model's derivative
-    is a central difference over ``rel_step`` (see
-    :func:`jaxdem.finite_difference_model`). The precision is statistical:
-    about ``0.078 sqrt(1 / members + 1 / experiments)`` in ``mu_s`` for the
-    default column (measured: std 0.0195 with 32 and 32), so two standard
-    deviations inside 2% of ``mu_s = 0.3`` take about 1400 columns each.
+    The model is the same mean over ``members`` other random columns, so
+    model and "experiment" differ by sampling noise, as a real measurement
+    would. Each parameter set runs all the model's columns from the same
+    initial states (common random numbers) as one packed system
+    (``Ensemble.advance(shared=...)``). A single heap is useless for
+    gradients: its shape is a staircase in ``mu_s`` (flat while the
+    contacts stick, a jump where one slips; see docs/gradients.md), so the
+    model's derivative is a central difference over ``rel_step`` (see
+    :func:`jaxdem.finite_difference_model`), and the fit is Gauss-Newton
+    (``calibrate(method="gauss-newton")``), which needs one evaluation of
+    the model per iteration and stops once its next step is inside the noise.
+
+    The precision is statistical: one column's heap pins ``mu_s`` to about
+    0.05 (measured; benchmarks/README.md, "Calibration case (c)"), so the
+    fit's standard deviation is about ``0.05 sqrt(1 / members + 1 /
+    experiments)``, and a 2% fit of ``mu_s`` = 0.3 takes several hundred
+    columns.
     """
     radius, dt = 0.005, 5e-5
     grain = _shapes.get_shape(shape, radius=radius)
-    experiments = members if experiments is None else int(experiments)
+    experiments = 2 * members if experiments is None else int(experiments)
     if members < 2 or experiments < 2:
         raise InputError("repose_case: members and experiments must each be >= 2 (a spread).")
     n_grains = int(np.prod(grid))
     body_ids = np.repeat(np.arange(n_grains), grain.n_spheres)
     mat = Material(k_n=5e4, e_n=0.1, mu_s=mu_s)
+    # A skin of 0.4 radius: the collapse is fast, and rebuilding less often pays
+    # for the longer lists (about 25% faster than the default 0.2; measured).
+    search = NeighborSearch(skin=0.4 * radius)
 
     def column_sim(seed):
         return Simulation.create(
             _column(grain, grid, seed), radius, density=2500.0, material=mat,
             walls=plane((0, 0, 0), (0, 0, 1), mat), gravity=(0, 0, -G), dt=dt, body_ids=body_ids,
-            rotation="rk4", neighbors=NeighborSearch(backend="brute"), dtype=dtype,
+            neighbors=search, dtype=dtype,
         )  # fmt: skip
 
     def settled(ens, value):
         ens = dataclasses.replace(ens, params=set_param(ens.params, "mu_s", value))
-        return ens.run(steps, chunk=steps, progress=progress)
+        # Chunks of a fifth: a list that overflows is grown and only its chunk redone.
+        return ens.run(steps, chunk=max(steps // 5, 1), progress=progress)
 
     # The experiment: `experiments` columns at the true mu_s (seeds apart from the model's).
     lab = settled(Ensemble.stack([column_sim(10_000 + j) for j in range(experiments)]), mu_s)
@@ -294,28 +301,28 @@ def repose_case(
     spread = heaps.std(axis=0, ddof=1)
     sigma = spread * np.sqrt(1.0 / experiments + 1.0 / members)
 
-    # The model's columns, with lists large enough for the friction range of a fit.
-    template = Ensemble.stack([column_sim(j) for j in range(members)])
+    # Lists large enough for the friction range of a fit: the experiment's, and
+    # those of a few columns at either end of the range, with a margin.
+    probe = Ensemble.stack([column_sim(j) for j in range(min(members, 16))])
     grown = [lab.system.neighbors]
     for value in (mu_s * (1 - offset) ** 2, mu_s * (1 + offset) ** 2):
-        grown.append(settled(template, value).system.neighbors)
+        grown.append(settled(probe, value).system.neighbors)
     cfg = dataclasses.replace(
         grown[0],
-        **{f: int(1.25 * max(getattr(g, f) for g in grown)) + 1 for f in _CAPACITIES},
+        **{f: int(1.5 * max(getattr(g, f) for g in grown)) + 1 for f in _CAPACITIES},
     )  # fmt: skip
     template = Ensemble.stack([column_sim(j).with_neighbor_config(cfg) for j in range(members)])
+    one = template.member(0).params
+
+    def heaps_at(value):
+        ens = template.advance(steps, shared=set_param(one, "mu_s", value), throw=False)
+        out = jnp.mean(jax.vmap(_heap)(ens.state), axis=0)
+        # A list that overflowed dropped contacts: poison the result rather than fit it.
+        return jnp.where(jnp.any(ens.state.nbrs.overflow), jnp.nan, out)
 
     def batched(p):
-        k = p["mu_s"].shape[0]
-        state, params = jax.tree.map(
-            lambda x: jnp.concatenate([x] * k), (template.state, template.params)
-        )
-        params = set_param(params, "mu_s", jnp.repeat(p["mu_s"], members), batched=True)
-        ens = Ensemble(state=state, params=params, system=template.system).advance(steps)
-        out = jax.vmap(_heap)(ens.state).reshape(k, members, 2).mean(axis=1)
-        # A list that overflowed dropped contacts: poison the result rather than fit it.
-        lost = jnp.any(ens.state.nbrs.overflow.reshape(k, members), axis=1)
-        return jnp.where(lost[:, None], jnp.nan, out)
+        # One parameter set after another, each all columns packed into one system.
+        return jax.lax.map(heaps_at, p["mu_s"])
 
     truth = {"mu_s": mu_s}
     return Case(
@@ -331,7 +338,7 @@ def repose_case(
             f"{grid} columns of {shape}s, after {steps * dt:.2g} s"
         ),
         sigma=sigma,
-        # Stop once the fit is well inside the noise (RMS residual below 0.1 sigma),
-        # and do not let the line search chase the noise (4 trials per step).
-        options={"atol": 0.1, "optimizer": _noisy_lbfgs()},
+        # Gauss-Newton, stopping once the next step is below 0.3 standard
+        # deviations (or the fit is well inside the noise: RMS residual 0.1 sigma).
+        options={"method": "gauss-newton", "std_tol": 0.3, "atol": 0.1},
     )
