@@ -176,8 +176,13 @@ def test_shared_traced_parameters_pack_the_members_and_match_their_own(x64):
     mat = jd.Material(k_n=2e3, e_n=0.1, mu_s=0.5)
     sims = [
         jd.Simulation.create(
-            pos + [0, 0.003 * k, 0], 0.001, density=2500.0, material=mat,
-            walls=jd.plane((0, 0, 0), (0, 0, 1), mat), gravity=(0, 0, -9.81), dt=3e-6,
+            pos + [0, 0.003 * k, 0],
+            0.001,
+            density=2500.0,
+            material=mat,
+            walls=jd.plane((0, 0, 0), (0, 0, 1), mat),
+            gravity=(0, 0, -9.81),
+            dt=3e-6,
             velocities=np.tile([0.05 * (k + 1), 0.0, -0.05], (2, 1)),
             model=jd.ContactModel(rolling=False, twisting=False),
         )  # fmt: skip
