@@ -264,11 +264,11 @@ def repose_case(
     (``calibrate(method="gauss-newton")``), which needs one evaluation of
     the model per iteration and stops once its next step is inside the noise.
 
-    The precision is statistical: one column's heap pins ``mu_s`` to about
-    0.05 (measured; benchmarks/README.md, "Calibration case (c)"), so the
-    fit's standard deviation is about ``0.05 sqrt(1 / members + 1 /
-    experiments)``, and a 2% fit of ``mu_s`` = 0.3 takes several hundred
-    columns.
+    The precision is statistical: one column's heap pins ``mu_s`` to
+    ``s`` = 0.05-0.1 (measured; benchmarks/README.md, "Calibration case
+    (c)"), so the fit's standard deviation is about ``s sqrt(1 / members +
+    1 / experiments)``; two standard deviations inside 2% of ``mu_s`` = 0.3
+    take 700-2700 model columns and twice as many in the experiment.
     """
     radius, dt = 0.005, 5e-5
     grain = _shapes.get_shape(shape, radius=radius)
@@ -279,7 +279,8 @@ def repose_case(
     body_ids = np.repeat(np.arange(n_grains), grain.n_spheres)
     mat = Material(k_n=5e4, e_n=0.1, mu_s=mu_s)
     # A skin of 0.4 radius: the collapse is fast, and rebuilding less often pays
-    # for the longer lists (about 25% faster than the default 0.2; measured).
+    # for the longer lists (48 columns: 1.75 against 2.4 ms a step with the
+    # default 0.2, in separate processes, so within this machine's two speeds).
     search = NeighborSearch(skin=0.4 * radius)
 
     def column_sim(seed):
