@@ -11,13 +11,14 @@ relative error over all recovered parameters.
   sliding then rolling to rest -> ``mu_s``, ``mu_r``;
 - (c) ``repose``: mean height and spread of the heaps of collapsed columns
   of tetrahedral aggregates, averaged over ``--members`` random columns (and
-  ``--experiments`` independent "experiment" columns, default twice as
-  many) -> ``mu_s``, fitted by Gauss-Newton. Its precision is statistical;
+  ``--experiments`` independent "experiment" columns, default 2.5 times as
+  many) -> ``mu_s``, fitted by Gauss-Newton with the start's Jacobian (the
+  start evaluates 3 values of ``mu_s``, every later iteration one). Its precision is statistical;
   the case reports ``members_for_goal``, the model's ensemble size at which
   two standard deviations would fit inside the 2% goal with the same ratio
   of experiment to model columns (``members * (2 std / (0.02 mu_s))^2``).
 
-    python benchmarks/calibration.py [--quick] [--cases rebound,runout,repose] [--members 480]
+    python benchmarks/calibration.py [--quick] [--cases rebound,runout,repose] [--members 448]
 """
 
 from __future__ import annotations
@@ -34,16 +35,19 @@ def main():
         "--members",
         type=int,
         default=None,
-        help="repose: model columns (default 480; 8 quick)",
+        help="repose: model columns (default 448; 8 quick)",
     )
     parser.add_argument(
-        "--experiments", type=int, default=None, help="repose: experiment columns (2 x members)"
+        "--experiments", type=int, default=None, help="repose: experiment columns (default 2.5 x members)"
     )
     args = parser.parse_args()
     dtype = apply_dtype(args.dtype)
     import jaxdem as jd
 
-    members = args.members or (8 if args.quick else 480)
+    members = args.members or (8 if args.quick else 448)
+    # The experiment runs once, the model at 3 + 1-2 values of mu_s, so the variance
+    # s^2 (1 / E + 1 / M) per unit of cost is lowest near E = sqrt(5) M.
+    experiments = args.experiments or int(2.5 * members)
     t_start = time.perf_counter()
 
     def report(it, params, loss):
@@ -55,7 +59,7 @@ def main():
             duration=0.6 if args.quick else 0.8, samples=60 if args.quick else 80, dtype=dtype
         ),
         "repose": lambda: jd.repose_case(
-            members=members, experiments=args.experiments, dtype=dtype
+            members=members, experiments=experiments, dtype=dtype
         ),
     }
     results = {}
@@ -79,9 +83,10 @@ def main():
         }
         if name == "repose":
             results[name]["members"] = members
-            results[name]["experiments"] = args.experiments or 2 * members
-            # Gauss-Newton: the start and one per iteration, each at 3 values of mu_s.
+            results[name]["experiments"] = experiments
+            # Gauss-Newton: the start (3 values of mu_s) and one value per iteration.
             results[name]["model_evaluations"] = fit.iterations + 1
+            results[name]["mu_s_values_run"] = 3 + fit.iterations
             results[name]["total_s"] = round(setup + fit.wall_s, 2)
             results[name]["describe"] = case.describe
             results[name]["members_for_goal"] = int(

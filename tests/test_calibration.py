@@ -114,6 +114,55 @@ def test_gauss_newton_stops_inside_the_noise_after_few_evaluations(x64):
     assert chasing.iterations > fit.iterations
 
 
+def test_gauss_newton_with_the_first_jacobian_evaluates_values_only_after_the_start(x64):
+    """jacobian='first' (a chord method): the start costs 2 n + 1 parameter sets, every
+    later iteration one, and the fit still ends within 2 sigma of the truth."""
+    sizes = []
+
+    def batched(p):
+        jax.debug.callback(lambda a: sizes.append(a.shape[0]), p["a"])
+        return _staircase_ensemble(p)
+
+    model = jd.finite_difference_model(batched, rel_step=0.1)
+    truth = {"a": 0.4, "b": 1.5}
+    measured = np.asarray(_staircase_ensemble({k: jnp.asarray([v]) for k, v in truth.items()})[0])
+    sigma = np.full(2, 0.01)
+    noisy = measured + np.array([0.004, -0.006])
+    fit = jd.calibrate(
+        model, noisy, {"a": 0.52, "b": 1.05}, bounds={"a": (0.0, None)}, sigma=sigma,
+        method="gauss-newton", std_tol=0.3, jacobian="first",
+    )  # fmt: skip
+    assert fit.converged and fit.iterations <= 12, fit
+    assert sizes == [5] + [1] * fit.iterations, sizes
+    for k, v in truth.items():
+        assert abs(fit.params[k] - v) <= 2 * fit.std[k], fit
+    with pytest.raises(ValueError, match="jacobian must be"):
+        jd.calibrate(model, noisy, {"a": 0.5, "b": 1.0}, method="gauss-newton", jacobian="last")
+    with pytest.raises(ValueError, match="needs method='gauss-newton'"):
+        jd.calibrate(model, noisy, {"a": 0.5, "b": 1.0}, jacobian="first")
+
+
+@pytest.mark.parametrize("sigma, accepted", [(0.5, True), (0.2, False)])
+def test_gauss_newton_accepts_a_worse_step_only_inside_the_noise(x64, sigma, accepted):
+    """With std_tol and sigma, a step whose loss rose is kept if its RMS residual is
+    at most one sigma (a coin toss on a noisy model), refused beyond; without std_tol
+    any rise is refused."""
+
+    def model(p):  # slope 1 and a jump of 0.5 the derivative does not see
+        return jnp.reshape(p["a"] + 0.5 * jax.lax.stop_gradient(p["a"] > 0.95), (1,))
+
+    kw = dict(sigma=sigma, method="gauss-newton", max_iter=1)
+    # From a = 0.8 the Gauss-Newton step lands on a = 1.0, past the jump: r rises from
+    # -0.2 / sigma to 0.5 / sigma.
+    fit = jd.calibrate(model, [1.0], {"a": 0.8}, std_tol=0.05, **kw)
+    assert len(fit.param_history) == (2 if accepted else 1), fit.param_history
+    if accepted:
+        np.testing.assert_allclose(fit.param_history[1, 0], 1.0, rtol=1e-9)
+        assert fit.loss_history[1] > fit.loss_history[0]
+    plain = jd.calibrate(model, [1.0], {"a": 0.8}, **kw)
+    assert len(plain.param_history) == 1, plain.param_history
+
+
 def test_reverse_only_models_fall_back_to_reverse_mode(x64):
     """mode='auto' picks forward mode for a few parameters unless the model
     refuses jvp (a custom_vjp, like diffrax's adjoint in aggregate rotation)."""

@@ -192,6 +192,7 @@ def calibrate(
     mode: str = "auto",
     method: str = "optax",
     std_tol: float | None = None,
+    jacobian: str = "each",
 ) -> Calibration:
     """Fit the parameters of ``model`` to ``measured`` by least squares.
 
@@ -236,7 +237,18 @@ def calibrate(
         std_tol: ``"gauss-newton"`` only: stop when every parameter's next
             step is below ``std_tol`` standard deviations (the step is inside
             the noise, so further evaluations cannot improve the fit);
-            ``None``: not used.
+            ``None``: not used. With ``sigma`` given it also makes the
+            acceptance test noise-aware: a step whose loss rose but stays
+            inside the noise (RMS residual <= 1 sigma) is accepted, since
+            on a noisy model the order of two such losses is chance and a
+            refused step costs an evaluation.
+        jacobian: ``"gauss-newton"`` only: ``"each"`` (default) evaluates the
+            Jacobian at every iteration; ``"first"`` keeps the start's (a
+            chord method), so every later iteration evaluates the residuals
+            only. For a model whose Jacobian costs several evaluations (a
+            :func:`finite_difference_model` of n parameters costs 2 n + 1)
+            and whose slope changes little over the fit; the covariance
+            then comes from the start's Jacobian.
     """
     t0 = time.perf_counter()
     names = tuple(initial)
@@ -256,6 +268,10 @@ def calibrate(
         raise InputError(f"calibrate: method must be 'optax' or 'gauss-newton', got {method!r}.")
     if method == "gauss-newton" and optimizer is not None:
         raise InputError("calibrate: method='gauss-newton' takes no optimizer; drop one of them.")
+    if jacobian not in ("each", "first"):
+        raise InputError(f"calibrate: jacobian must be 'each' or 'first', got {jacobian!r}.")
+    if jacobian != "each" and method != "gauss-newton":
+        raise InputError(f"calibrate: jacobian={jacobian!r} needs method='gauss-newton'.")
     if std_tol is not None and not (method == "gauss-newton" and float(std_tol) > 0):
         raise InputError(
             f"calibrate: std_tol (got {std_tol!r}) must be > 0 and needs method='gauss-newton'."
@@ -315,7 +331,7 @@ def calibrate(
 
     if method == "gauss-newton":
         u, r, jac, losses, history, it, converged = _gauss_newton(
-            residuals_u, u, forward, stop, sigma_given, as_floats, callback
+            residuals_u, u, forward, stop, sigma_given, as_floats, callback, jacobian == "first"
         )
         # Covariance in p from the last Jacobian in u: C_p = D C_u D, D = dp/du.
         d = np.asarray(jax.jacfwd(lambda v: jnp.stack(list(physical(v).values())))(u), np.float64)
@@ -449,22 +465,29 @@ def _supports_forward(f, x) -> bool:
     return True
 
 
-def _gauss_newton(residuals_u, u, forward, stop, sigma_given, as_floats, callback):
+def _gauss_newton(residuals_u, u, forward, stop, sigma_given, as_floats, callback, chord=False):
     """Damped Gauss-Newton (Levenberg-Marquardt) in ``u``.
 
-    One model evaluation (residuals and Jacobian) per iteration. A step that
-    raises the loss is refused and retried with more damping (``lambda``
-    times 10); an accepted one lowers it (divided by 10, to zero below 1e-6).
-    Returns ``(u, r, J, losses, history, iterations, converged)`` at the last
-    accepted point.
+    One model evaluation (residuals and Jacobian; residuals only after the
+    start if ``chord``) per iteration. A step that raises the loss is refused
+    and retried with more damping (``lambda`` times 10), unless the noise
+    test of ``std_tol`` accepts it; an accepted one lowers the damping
+    (divided by 10, to zero below 1e-6). Returns ``(u, r, J, losses, history,
+    iterations, converged)`` at the last accepted point.
     """
     if forward:
         evaluate = jit(lambda v: _value_and_jacfwd(residuals_u, v))
     else:
         evaluate = jit(lambda v: (residuals_u(v), jax.jacrev(residuals_u)(v)))
+    values = jit(residuals_u)
+    # Inside the noise: with sigma given, residuals of pure noise have RMS 1.
+    noise_loss = 0.5 * stop.m if (sigma_given and stop.std_tol is not None) else -np.inf
 
-    def at(v, it):
-        r, jac = (np.asarray(x, np.float64) for x in evaluate(v))
+    def at(v, it, jac=None):
+        if jac is None:
+            r, jac = (np.asarray(x, np.float64) for x in evaluate(v))
+        else:
+            r = np.asarray(values(v), np.float64)
         loss = 0.5 * float(r @ r)
         if not (np.isfinite(loss) and np.all(np.isfinite(jac))):
             raise _non_finite(it, as_floats(v))
@@ -481,8 +504,11 @@ def _gauss_newton(residuals_u, u, forward, stop, sigma_given, as_floats, callbac
         du = -np.linalg.pinv(h + lam * np.diag(np.diag(h))) @ g
         u_np = np.asarray(u, np.float64)
         if stop.std_tol is not None:
-            std_u = np.sqrt(np.maximum(np.diag(_covariance(jac, loss, sigma_given)), 0.0))
-            inside = np.all(np.abs(du) <= stop.std_tol * std_u)
+            # The undamped step: damping after refused trials shrinks a step
+            # without bringing the fit any closer to the data.
+            cov = _covariance(jac, loss, sigma_given)
+            std_u = np.sqrt(np.maximum(np.diag(cov), 0.0))
+            inside = np.all(np.abs(np.linalg.pinv(h) @ g) <= stop.std_tol * std_u)
         else:
             inside = False
         if inside or stop.small(du, u_np):
@@ -490,8 +516,8 @@ def _gauss_newton(residuals_u, u, forward, stop, sigma_given, as_floats, callbac
             break
         it += 1
         trial = jnp.asarray(u_np + du, u.dtype)
-        r_new, jac_new, loss_new = at(trial, it)
-        if loss_new > loss:
+        r_new, jac_new, loss_new = at(trial, it, jac if chord else None)
+        if loss_new > max(loss, noise_loss):
             lam = max(10.0 * lam, 1e-3)
             continue
         u, r, jac, loss = trial, r_new, jac_new, loss_new

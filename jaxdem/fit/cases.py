@@ -261,8 +261,10 @@ def repose_case(
     contacts stick, a jump where one slips; see docs/gradients.md), so the
     model's derivative is a central difference over ``rel_step`` (see
     :func:`jaxdem.finite_difference_model`), and the fit is Gauss-Newton
-    (``calibrate(method="gauss-newton")``), which needs one evaluation of
-    the model per iteration and stops once its next step is inside the noise.
+    with the start's Jacobian (``calibrate(method="gauss-newton",
+    jacobian="first")``): the start runs 3 values of ``mu_s``, each later
+    iteration one, and the fit stops once its next step is inside one
+    standard deviation.
 
     The precision is statistical: one column's heap pins ``mu_s`` to
     ``s`` = 0.05-0.1 (measured; benchmarks/README.md, "Calibration case
@@ -295,23 +297,30 @@ def repose_case(
         # Chunks of a fifth: a list that overflows is grown and only its chunk redone.
         return ens.run(steps, chunk=max(steps // 5, 1), progress=progress)
 
+    # Lists large enough for the friction range of a fit: those of a few columns
+    # at either end of the range, with a margin. Sized before the experiment runs,
+    # so that neither it nor the model grows its lists (a recompilation and a
+    # chunk run again each time).
+    probe = Ensemble.stack([column_sim(j) for j in range(min(members, 16))])
+    grown = [
+        settled(probe, v).system.neighbors
+        for v in (mu_s * (1 - offset) ** 2, mu_s * (1 + offset) ** 2)
+    ]
+    cfg = dataclasses.replace(
+        grown[0],
+        **{f: int(1.5 * max(getattr(g, f) for g in grown)) + 1 for f in _CAPACITIES},
+    )  # fmt: skip
+
     # The experiment: `experiments` columns at the true mu_s (seeds apart from the model's).
-    lab = settled(Ensemble.stack([column_sim(10_000 + j) for j in range(experiments)]), mu_s)
+    lab = Ensemble.stack(
+        [column_sim(10_000 + j).with_neighbor_config(cfg) for j in range(experiments)]
+    )
+    lab = settled(lab, mu_s)
     heaps = np.asarray(jax.vmap(_heap)(lab.state), np.float64)
     measured = heaps.mean(axis=0)
     spread = heaps.std(axis=0, ddof=1)
     sigma = spread * np.sqrt(1.0 / experiments + 1.0 / members)
 
-    # Lists large enough for the friction range of a fit: the experiment's, and
-    # those of a few columns at either end of the range, with a margin.
-    probe = Ensemble.stack([column_sim(j) for j in range(min(members, 16))])
-    grown = [lab.system.neighbors]
-    for value in (mu_s * (1 - offset) ** 2, mu_s * (1 + offset) ** 2):
-        grown.append(settled(probe, value).system.neighbors)
-    cfg = dataclasses.replace(
-        grown[0],
-        **{f: int(1.5 * max(getattr(g, f) for g in grown)) + 1 for f in _CAPACITIES},
-    )  # fmt: skip
     template = Ensemble.stack([column_sim(j).with_neighbor_config(cfg) for j in range(members)])
     one = template.member(0).params
 
@@ -339,7 +348,9 @@ def repose_case(
             f"{grid} columns of {shape}s, after {steps * dt:.2g} s"
         ),
         sigma=sigma,
-        # Gauss-Newton, stopping once the next step is below 0.3 standard
-        # deviations (or the fit is well inside the noise: RMS residual 0.1 sigma).
-        options={"method": "gauss-newton", "std_tol": 0.3, "atol": 0.1},
+        # Gauss-Newton with the start's Jacobian (later iterations evaluate one
+        # value of mu_s, not three), stopping once the next step is below one
+        # standard deviation: every evaluation carries its own sampling noise, so
+        # smaller steps only reshuffle it (or once the RMS residual is 0.1 sigma).
+        options={"method": "gauss-newton", "jacobian": "first", "std_tol": 1.0, "atol": 0.1},
     )
