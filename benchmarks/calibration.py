@@ -38,7 +38,10 @@ def main():
         help="repose: model columns (default 448; 8 quick)",
     )
     parser.add_argument(
-        "--experiments", type=int, default=None, help="repose: experiment columns (default 2.5 x members)"
+        "--experiments",
+        type=int,
+        default=None,
+        help="repose: experiment columns (default 2.5 x members)",
     )
     args = parser.parse_args()
     dtype = apply_dtype(args.dtype)
@@ -58,9 +61,7 @@ def main():
         "runout": lambda: jd.runout_case(
             duration=0.6 if args.quick else 0.8, samples=60 if args.quick else 80, dtype=dtype
         ),
-        "repose": lambda: jd.repose_case(
-            members=members, experiments=experiments, dtype=dtype
-        ),
+        "repose": lambda: jd.repose_case(members=members, experiments=experiments, dtype=dtype),
     }
     results = {}
     for name in args.cases.split(","):
