@@ -235,7 +235,8 @@ def calibrate(
             fewer model evaluations; the covariance comes from the last
             Jacobian, without another evaluation.
         std_tol: ``"gauss-newton"`` only: stop when every parameter's next
-            step is below ``std_tol`` standard deviations (the step is inside
+            step (damped, after refused trials) is below ``std_tol``
+            standard deviations (the step is inside
             the noise, so further evaluations cannot improve the fit);
             ``None``: not used. With ``sigma`` given it also makes the
             acceptance test noise-aware: a step whose loss rose but stays
@@ -504,11 +505,10 @@ def _gauss_newton(residuals_u, u, forward, stop, sigma_given, as_floats, callbac
         du = -np.linalg.pinv(h + lam * np.diag(np.diag(h))) @ g
         u_np = np.asarray(u, np.float64)
         if stop.std_tol is not None:
-            # The undamped step: damping after refused trials shrinks a step
-            # without bringing the fit any closer to the data.
-            cov = _covariance(jac, loss, sigma_given)
-            std_u = np.sqrt(np.maximum(np.diag(cov), 0.0))
-            inside = np.all(np.abs(np.linalg.pinv(h) @ g) <= stop.std_tol * std_u)
+            # The damped step: after refused trials, a step that has shrunk inside
+            # the noise ends the fit (no trial that small can be told apart).
+            std_u = np.sqrt(np.maximum(np.diag(_covariance(jac, loss, sigma_given)), 0.0))
+            inside = np.all(np.abs(du) <= stop.std_tol * std_u)
         else:
             inside = False
         if inside or stop.small(du, u_np):
