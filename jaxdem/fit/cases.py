@@ -267,10 +267,11 @@ def repose_case(
     standard deviation.
 
     The precision is statistical: one column's heap pins ``mu_s`` to
-    ``s`` = 0.05-0.1 (measured; benchmarks/README.md, "Calibration case
-    (c)"), so the fit's standard deviation is about ``s sqrt(1 / members +
-    1 / experiments)``; two standard deviations inside 2% of ``mu_s`` = 0.3
-    take 700-2700 model columns and twice as many in the experiment.
+    ``s`` = 0.05-0.1 (measured; the 448-column fit's covariance gives 0.10;
+    benchmarks/README.md, "Calibration case (c)"), so the fit's standard
+    deviation is about ``s sqrt(1 / members + 1 / experiments)``; two
+    standard deviations inside 2% of ``mu_s`` = 0.3 take about 2400 columns
+    a side at ``s`` = 0.1.
     """
     radius, dt = 0.005, 5e-5
     grain = _shapes.get_shape(shape, radius=radius)
