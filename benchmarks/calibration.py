@@ -85,9 +85,11 @@ def main():
         if name == "repose":
             results[name]["members"] = members
             results[name]["experiments"] = experiments
-            # Gauss-Newton: the start (3 values of mu_s) and one value per iteration.
+            # Gauss-Newton: the start (3 values of mu_s, a central difference) and
+            # one evaluation per iteration, of 1 value with the start's Jacobian, else 3.
+            per_iteration = 1 if case.options.get("jacobian") == "first" else 3
             results[name]["model_evaluations"] = fit.iterations + 1
-            results[name]["mu_s_values_run"] = 3 + fit.iterations
+            results[name]["mu_s_values_run"] = 3 + per_iteration * fit.iterations
             results[name]["total_s"] = round(setup + fit.wall_s, 2)
             results[name]["describe"] = case.describe
             results[name]["members_for_goal"] = int(
