@@ -75,6 +75,18 @@ def test_small_values_pass_without_a_boundary():
     assert "conditional" in text, text
 
 
+def test_small_values_keep_the_boundary_of_their_derivatives():
+    """Derivative graphs of a small law duplicate far more than its primal: the tangent
+    and its transpose keep their conditional below MIN_ELEMENTS (a gradient through
+    16 spheres in a box ran 35x faster with it, benchmarks/README.md)."""
+    x = jnp.ones(MIN_ELEMENTS - 1)
+    conds = lambda f, *a: str(jax.make_jaxpr(f)(*a)).count("cond[")  # noqa: E731
+    jvp = lambda x, t: jax.jvp(lambda u: _law(u, x), (x,), (t,))  # noqa: E731
+    vjp = lambda x, c: jax.vjp(lambda u: _law(u, x), x)[1](c)  # noqa: E731
+    assert conds(jvp, x, x) == 1  # the tangent's only
+    assert conds(vjp, x, (x,) * 4) == 2  # linearised tangent and its transpose
+
+
 def test_stage_composes_with_vmap_and_both_derivative_modes():
     def f(v, staged=True):
         a = jnp.sin(v) * v

@@ -22,8 +22,11 @@ boundary, its predicate taken from the primal (one for the whole batch
 under ``vmap``) so that the conditional is linear and transposes: forward
 and reverse mode are staged like the step itself. Values of fewer than
 :data:`MIN_ELEMENTS` elements (single-particle set-ups) are passed through
-without a boundary: there the conditional costs more than it saves; the
-tangents' size is judged per member.
+without a boundary: there the conditional costs more than it saves. Their
+tangents keep it at every size: the derivative graphs duplicate far more
+than the primal (a reverse pass through 500 steps of 16 spheres in a box,
+whose wall list has 64 entries: 6.4 s without, 0.18 s with;
+``benchmarks/README.md``).
 """
 
 from __future__ import annotations
@@ -100,7 +103,7 @@ def _stage_tangent(primal, tangent):
     leaves, treedef = jax.tree.flatten(tangent)
     floats = [i for i, x in enumerate(leaves) if jnp.issubdtype(x.dtype, jnp.inexact)]
     sub = [leaves[i] for i in floats]
-    if not sub or max(jnp.size(x) for x in sub) < MIN_ELEMENTS:
+    if not sub:
         return tangent
     # constant zeros, not zeros_like(t): the never-taken branch must be linear in t
     zeros = lambda t: [jnp.zeros(x.shape, x.dtype) for x in t]  # noqa: E731
