@@ -57,7 +57,7 @@ def _assert_pack_then_unpack_gives_back(state):
     """Lists, contact history and per-body arrays survive packing member for member."""
     from jaxdem.engine import packing
 
-    back = packing.unpack(packing.pack(state), state)
+    back = jax.jit(lambda s: packing.unpack(packing.pack(s), s))(state)  # one compilation
     same = ("idx", "lo", "hi", "wall_p", "wall_w", "ref_pos", "n_pairs", "n_wall_pairs")
     for name in same:
         np.testing.assert_array_equal(getattr(back.nbrs, name), getattr(state.nbrs, name))
@@ -74,7 +74,8 @@ def test_packed_layout_steps_each_member_as_the_vmap_layout_does(x64):
     one particle axis follow the same trajectories, contacts and diagnostics; and
     packing then unpacking an ensemble in contact gives it back bit for bit (one test,
     so the two share their compilations)."""
-    ens = jd.Ensemble.stack([_shaken_aggregates(s) for s in range(3)])
+    # seeds whose lists get the same capacities: the three creations share their compilations
+    ens = jd.Ensemble.stack([_shaken_aggregates(s) for s in (1, 4, 6)])
     assert ens.layout() == ("packed" if jax.default_backend() == "cpu" else "vmap")
     ens = ens.advance(1000, layout="vmap")  # into contact
     a = ens.advance(1000, layout="vmap")
