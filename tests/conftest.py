@@ -1,6 +1,9 @@
 """Shared fixtures and helpers for the jaxdem test suite.
 
-- ``dtype``: runs a test once in float32 and once in float64. It switches
+- ``dtype``: runs a test once in float32 and once in float64, the float64
+  twin in the slow job (``-m slow``; the default suite must stay under ten
+  minutes on two cores with a cold compilation cache, and CI runs both,
+  ``.ci/run``). It switches
   ``jax_enable_x64`` for the duration of the test (restored afterwards, even
   when the test fails), so every array the test builds, including
   :class:`jaxdem.Material` leaves, has the requested precision. Pass it on as
@@ -65,7 +68,7 @@ def _set_x64(enabled: bool):
     return previous
 
 
-@pytest.fixture(params=["float32", "float64"])
+@pytest.fixture(params=["float32", pytest.param("float64", marks=pytest.mark.slow)])
 def dtype(request):
     """The float dtype of the test; x64 is enabled exactly for float64."""
     previous = _set_x64(request.param == "float64")
