@@ -14,6 +14,19 @@ def _law(x, y):
     return a * 2.0, a + 1.0, a - 3.0, a * y
 
 
+def _law_jvp(x, t):
+    return jax.jvp(lambda u: _law(u, x), (x,), (t,))
+
+
+def _law_vjp(x, c):
+    return jax.vjp(lambda u: _law(u, x), x)[1](c)
+
+
+def _conds(f, *args):
+    """The number of conditionals in the jaxpr of ``f(*args)``."""
+    return str(jax.make_jaxpr(f)(*args)).count("cond[")
+
+
 def test_stage_is_the_identity_under_jit_grad_jvp_vmap(dtype):
     x = jnp.linspace(-1.0, 1.0, N, dtype=dtype)
     tree = {"a": x, "b": (x * 2, jnp.arange(N))}
@@ -51,9 +64,7 @@ def test_derivatives_are_staged_too():
     took 4.47 s before, 2.93 s after).
     """
     x = jnp.ones(N)
-    conds = lambda f, *a: str(jax.make_jaxpr(f)(*a)).count("cond[")  # noqa: E731
-    jvp = lambda x, t: jax.jvp(lambda u: _law(u, x), (x,), (t,))  # noqa: E731
-    vjp = lambda x, c: jax.vjp(lambda u: _law(u, x), x)[1](c)  # noqa: E731
+    conds, jvp, vjp = _conds, _law_jvp, _law_vjp
     assert conds(jvp, x, x) == 2  # the primal's and the tangent's
     assert conds(vjp, x, (x,) * 4) == 3  # primal, linearised tangent, its transpose
     batch = jnp.ones((3, N))
@@ -80,11 +91,8 @@ def test_small_values_keep_the_boundary_of_their_derivatives():
     and its transpose keep their conditional below MIN_ELEMENTS (a gradient through
     16 spheres in a box ran 35x faster with it, benchmarks/README.md)."""
     x = jnp.ones(MIN_ELEMENTS - 1)
-    conds = lambda f, *a: str(jax.make_jaxpr(f)(*a)).count("cond[")  # noqa: E731
-    jvp = lambda x, t: jax.jvp(lambda u: _law(u, x), (x,), (t,))  # noqa: E731
-    vjp = lambda x, c: jax.vjp(lambda u: _law(u, x), x)[1](c)  # noqa: E731
-    assert conds(jvp, x, x) == 1  # the tangent's only
-    assert conds(vjp, x, (x,) * 4) == 2  # linearised tangent and its transpose
+    assert _conds(_law_jvp, x, x) == 1  # the tangent's only
+    assert _conds(_law_vjp, x, (x,) * 4) == 2  # linearised tangent and its transpose
 
 
 def test_stage_composes_with_vmap_and_both_derivative_modes():

@@ -48,9 +48,10 @@ def _always_true(tree):
     return (leaf.astype(jnp.int32) | 1) != 0
 
 
-# Below this many elements in the largest value a stage costs more than the
-# recomputation it saves: a conditional costs ~2 us to dispatch, and the step has
-# nine. Measured with ``Simulation.run`` on jittered lattices of spheres in a box
+# Below this many elements in the largest value a primal stage costs more than the
+# recomputation it saves (tangents are staged at every size, ``_stage_tangent``): a
+# conditional costs ~2 us to dispatch, and the step has nine. Measured with
+# ``Simulation.run`` on jittered lattices of spheres in a box
 # (2026-12-18, us per step, staged / not staged): 1 sphere (pair capacity 64)
 # 105 / 34; 30 spheres (capacity 104) 90 / 112; 100 (300) 173 / 263; 300 (900)
 # 370 / 465. Decided from static shapes, so it costs nothing at run time.
