@@ -64,12 +64,11 @@ def test_derivatives_are_staged_too():
     took 4.47 s before, 2.93 s after).
     """
     x = jnp.ones(N)
-    conds, jvp, vjp = _conds, _law_jvp, _law_vjp
-    assert conds(jvp, x, x) == 2  # the primal's and the tangent's
-    assert conds(vjp, x, (x,) * 4) == 3  # primal, linearised tangent, its transpose
+    assert _conds(_law_jvp, x, x) == 2  # the primal's and the tangent's
+    assert _conds(_law_vjp, x, (x,) * 4) == 3  # primal, linearised tangent, its transpose
     batch = jnp.ones((3, N))
-    assert conds(jax.vmap(jvp), batch, batch) == 2
-    assert conds(jax.vmap(vjp), batch, (batch,) * 4) == 3
+    assert _conds(jax.vmap(_law_jvp), batch, batch) == 2
+    assert _conds(jax.vmap(_law_vjp), batch, (batch,) * 4) == 3
 
 
 def test_small_values_pass_without_a_boundary():
