@@ -193,6 +193,43 @@ def test_large_particles_last_are_paired_directly(periodic_box):
     assert len(listed_pairs(blind)) < len(listed_pairs(nbrs))
 
 
+@pytest.mark.parametrize(
+    "backend,n_large",
+    [("brute", 0), ("cell", 0), ("cell", 2), pytest.param("jaxmd", 0, marks=JAXMD.marks)],
+)
+def test_refit_lists_are_the_build_at_the_new_capacities(backend, n_large):
+    """Cut or padded to other capacities, a build's lists are bit for bit those of a
+    build at those capacities (what spares Simulation.create its second compilation);
+    lists that do not fit are refused."""
+    from jaxdem.engine.capacity import fit
+
+    pos, radius = packing(("poly", "cube"), None)
+    radius[len(radius) - n_large :] = 4 * R
+    walls = jd.box((0.0, 0.0, 0.0), (0.12, 0.12, 0.12), jd.Material(k_n=1.0))
+    wall_pos, wall_normal = walls.position(0.0), walls.normal
+    args = (jnp.asarray(pos), jnp.asarray(radius), jnp.arange(N_PACK))
+    cfg = _config(backend, None, wall_capacity=N_PACK, n_large=n_large)
+    first = _build(*args, cfg, wall_pos, wall_normal)
+    assert int(first.n_pairs) > 0 and int(first.n_wall_pairs) > 0
+    padded = dataclasses.replace(
+        cfg, capacity=cfg.capacity + 5, pair_capacity=cfg.pair_capacity + 7,
+        wall_capacity=cfg.wall_capacity + 3, cell_capacity=cfg.cell_capacity + 1,
+    )  # fmt: skip
+    for target in (fit(cfg, first), padded):  # every list cut, then every list padded
+        if backend == "jaxmd":  # its candidates' order follows its cell capacity
+            assert not nb.refits(first, cfg, target)
+            target = dataclasses.replace(target, cell_capacity=cfg.cell_capacity)
+        fresh = _build(*args, target, wall_pos, wall_normal)
+        refit = nb.refit(first, cfg, target)
+        for a, b in zip(jax.tree.leaves(refit), jax.tree.leaves(fresh), strict=True):
+            assert a.shape == b.shape and a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
+    tight = dataclasses.replace(cfg, pair_capacity=int(first.n_pairs) - 1)
+    assert not nb.refits(first, cfg, tight)
+    with pytest.raises(jd.InputError, match="build them again"):
+        nb.refit(first, cfg, tight)
+
+
 def test_create_lists_an_intruder_directly():
     grid = np.stack(np.meshgrid(*[np.arange(10)] * 2, np.arange(3), indexing="ij"), -1)
     pos = np.vstack([0.003 * grid.reshape(-1, 3), [[0.015, 0.015, 0.03]]])

@@ -555,8 +555,11 @@ class Simulation(eqx.Module):
             cfg = grow(cfg, nbrs, headroom)
         sized = fit(cfg, nbrs, headroom)
         if sized != cfg:
-            cfg = sized
-            nbrs = _build_jit(st.pos, st.radius, st.body, cfg, wall_pos, walls.normal, 0, reach)
+            built, cfg = cfg, sized
+            if nb.refits(nbrs, built, cfg):  # the same lists, padded or cut: no second compile
+                nbrs = nb.refit(nbrs, built, cfg)
+            else:
+                nbrs = _build_jit(st.pos, st.radius, st.body, cfg, wall_pos, walls.normal, 0, reach)
         return self._install(nbrs, cfg)
 
     def with_neighbor_config(self, cfg: NeighborConfig) -> Simulation:
@@ -582,7 +585,12 @@ class Simulation(eqx.Module):
         old_walls = st.contacts.walls
         if st.nbrs.ref_wall.shape[0] != walls.count:  # wall set changed: no wall history
             old_walls = jax.tree.map(jnp.zeros_like, old_walls)
-        pairs, wall_hist = _remap_jit(st.nbrs, nbrs, st.contacts.pairs, old_walls, walls.count)
+        hist = (st.contacts.pairs, old_walls)
+        if any(np.any(np.asarray(h)) for h in jax.tree.leaves(hist)):
+            pairs, wall_hist = _remap_jit(st.nbrs, nbrs, *hist, walls.count)
+        else:  # a fresh state (creation): zero history, as remapping it would give
+            pairs = _zeros(st.contacts.pairs, cfg.pair_capacity)
+            wall_hist = _zeros(old_walls, cfg.wall_capacity)
         contacts = type(st.contacts)(pairs=pairs, walls=wall_hist)
         state = dataclasses.replace(st, nbrs=nbrs, contacts=contacts)
         system = dataclasses.replace(self.system, neighbors=cfg)
@@ -649,6 +657,11 @@ _build_jit = jax.jit(nb.build, static_argnums=3)
 # raised the peak memory of creating 3.4e5 spheres by a third).
 _remap_jit = jax.jit(nb.remap_history, static_argnums=4)
 _step_jit = jit(impulse_step)
+
+
+def _zeros(hist, size: int):
+    """Zero contact history for a list of ``size`` entries, made on the host (no compile)."""
+    return jax.tree.map(lambda h: jnp.asarray(np.zeros((size,), h.dtype)), hist)
 
 
 @jax.jit

@@ -535,6 +535,62 @@ def resize(nbrs: NeighborList, pairs: ContactHistory, walls: ContactHistory, cfg
     return nbrs, pairs, walls
 
 
+def refits(nbrs: NeighborList, built: NeighborConfig, cfg: NeighborConfig) -> bool:
+    """Whether :func:`refit` can carry lists built at ``built`` over to ``cfg``.
+
+    The build must not have overflowed and its counts must fit ``cfg``
+    (concrete values), and the search must be the same. jax-md's candidates
+    come in an order that depends on its cell capacity, so with that backend
+    the cell capacity must not change.
+    """
+    same_cells = built.backend != "jaxmd" or built.cell_capacity == cfg.cell_capacity
+    return (
+        built.backend == cfg.backend
+        and same_cells
+        and not bool(nbrs.overflow)
+        and int(nbrs.max_count) <= cfg.capacity
+        and int(nbrs.n_pairs) <= cfg.pair_capacity
+        and int(nbrs.n_wall_pairs) <= cfg.wall_capacity
+        and (cfg.backend == "brute" or int(nbrs.max_occupancy) <= cfg.cell_capacity)
+    )
+
+
+def refit(nbrs: NeighborList, built: NeighborConfig, cfg: NeighborConfig) -> NeighborList:
+    """The lists :func:`build` gives at ``cfg``, from lists it gave at ``built``.
+
+    A build keeps its entries at the front of each list in an order that does
+    not depend on the capacities (a particle's slots by candidate, pairs by
+    particle then slot, wall pairs by particle then wall), so the same build at
+    other capacities that hold every entry differs only in its padding: the
+    lists are cut or padded to ``cfg`` on the host, bit for bit what a second
+    build would give, without compiling one. Requires ``refits(nbrs, built,
+    cfg)``; lists that do not fit must be built again.
+    """
+    if not refits(nbrs, built, cfg):
+        raise InputError(f"the lists do not fit {cfg}: build them again at these capacities.")
+    n = nbrs.idx.shape[1]
+
+    def to(a, size, fill):
+        a = np.asarray(a)
+        if size <= a.shape[0]:
+            return jnp.asarray(a[:size])
+        pad = np.full((size - a.shape[0],) + a.shape[1:], fill, a.dtype)
+        return jnp.asarray(np.concatenate([a, pad]))
+
+    p, q = cfg.pair_capacity, cfg.wall_capacity
+    return eqx.tree_at(
+        lambda s: (s.idx, s.lo, s.hi, s.wall_p, s.wall_w),
+        nbrs,
+        (
+            to(nbrs.idx, cfg.capacity, n),
+            to(nbrs.lo, p, n),
+            to(nbrs.hi, p, n),
+            to(nbrs.wall_p, q, n),
+            to(nbrs.wall_w, q, 0),
+        ),
+    )
+
+
 def empty(n: int, cfg: NeighborConfig, n_walls: int, dtype) -> NeighborList:
     """Lists with every entry empty (shapes of ``cfg``), to be filled by :func:`build`."""
     p, q = cfg.pair_capacity, cfg.wall_capacity
