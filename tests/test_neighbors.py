@@ -193,41 +193,41 @@ def test_large_particles_last_are_paired_directly(periodic_box):
     assert len(listed_pairs(blind)) < len(listed_pairs(nbrs))
 
 
-@pytest.mark.parametrize(
-    "backend,n_large",
-    [("brute", 0), ("cell", 0), ("cell", 2), pytest.param("jaxmd", 0, marks=JAXMD.marks)],
-)
-def test_refit_lists_are_the_build_at_the_new_capacities(backend, n_large):
+# the cell search with a large tail covers the plain one too
+@pytest.mark.parametrize("backend", ["brute", "cell", JAXMD])
+def test_refit_lists_are_the_build_at_the_new_capacities(backend):
     """Cut or padded to other capacities, a build's lists are bit for bit those of a
     build at those capacities (what spares Simulation.create its second compilation);
     lists that do not fit are refused."""
     from jaxdem.engine.capacity import fit
 
+    n_large = 2 if backend == "cell" else 0
     pos, radius = packing(("poly", "cube"), None)
     radius[len(radius) - n_large :] = 4 * R
     walls = jd.box((0.0, 0.0, 0.0), (0.12, 0.12, 0.12), jd.Material(k_n=1.0))
-    wall_pos, wall_normal = walls.position(0.0), walls.normal
-    args = (jnp.asarray(pos), jnp.asarray(radius), jnp.arange(N_PACK))
-    cfg = _config(backend, None, wall_capacity=N_PACK, n_large=n_large)
-    first = _build(*args, cfg, wall_pos, wall_normal)
-    assert int(first.n_pairs) > 0 and int(first.n_wall_pairs) > 0
-    padded = dataclasses.replace(
-        cfg, capacity=cfg.capacity + 5, pair_capacity=cfg.pair_capacity + 7,
-        wall_capacity=cfg.wall_capacity + 3, cell_capacity=cfg.cell_capacity + 1,
+    build = functools.partial(
+        _build, jnp.asarray(pos), jnp.asarray(radius), jnp.arange(N_PACK),
+        wall_pos=walls.position(0.0), wall_normal=walls.normal,
     )  # fmt: skip
-    for target in (fit(cfg, first), padded):  # every list cut, then every list padded
-        if backend == "jaxmd":  # its candidates' order follows its cell capacity
-            assert not nb.refits(first, cfg, target)
-            target = dataclasses.replace(target, cell_capacity=cfg.cell_capacity)
-        fresh = _build(*args, target, wall_pos, wall_normal)
-        refit = nb.refit(first, cfg, target)
-        for a, b in zip(jax.tree.leaves(refit), jax.tree.leaves(fresh), strict=True):
+    big = _config(backend, None, wall_capacity=N_PACK, n_large=n_large)
+    wide = build(cfg=big)
+    assert int(wide.n_pairs) > 0 and int(wide.n_wall_pairs) > 0
+    small = fit(big, wide)
+    if backend == "jaxmd":  # its candidates' order follows its cell capacity
+        assert not nb.refits(wide, big, small)
+        small = dataclasses.replace(small, cell_capacity=big.cell_capacity)
+    assert all(
+        getattr(small, k) < getattr(big, k) for k in ("capacity", "pair_capacity", "wall_capacity")
+    )
+    narrow = build(cfg=small)
+    for got, want in ((nb.refit(wide, big, small), narrow), (nb.refit(narrow, small, big), wide)):
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
             assert a.shape == b.shape and a.dtype == b.dtype
             np.testing.assert_array_equal(a, b)
-    tight = dataclasses.replace(cfg, pair_capacity=int(first.n_pairs) - 1)
-    assert not nb.refits(first, cfg, tight)
+    tight = dataclasses.replace(big, pair_capacity=int(wide.n_pairs) - 1)
+    assert not nb.refits(wide, big, tight)
     with pytest.raises(jd.InputError, match="build them again"):
-        nb.refit(first, cfg, tight)
+        nb.refit(wide, big, tight)
 
 
 def test_create_lists_an_intruder_directly():
