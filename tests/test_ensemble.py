@@ -143,6 +143,7 @@ def test_gradient_through_the_packed_layout_equals_the_vmap_one(x64):
     np.testing.assert_allclose(g_packed, g_vmap, rtol=1e-10, atol=1e-14)
 
 
+@pytest.mark.slow  # 28 s of compilation; packing is tested above on three members
 def test_one_member_steps_packed_as_with_vmap(x64):
     """``layout="packed"`` with one member (a plain system, scalar tallies) works and
     agrees with the vmap layout (eight spheres dropped on a floor, in contact)."""

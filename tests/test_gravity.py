@@ -160,6 +160,7 @@ def _energy(state, params):
     return state.kinetic_energy() + u
 
 
+@pytest.mark.slow  # 40,000 steps, 21 s; the default suite steps this pair in the next test
 def test_kepler_orbit_of_two_aggregates(x64):
     """100 orbits: energy and L bounded at leapfrog level, period as Kepler's third law."""
     sim, period = _kepler_pair()
