@@ -584,7 +584,7 @@ class Simulation(eqx.Module):
         nbrs = eqx.tree_at(lambda s: s.n_builds, nbrs, st.nbrs.n_builds + 1)
         old_walls = st.contacts.walls
         if st.nbrs.ref_wall.shape[0] != walls.count:  # wall set changed: no wall history
-            old_walls = jax.tree.map(jnp.zeros_like, old_walls)
+            old_walls = _zeros(old_walls, st.nbrs.wall_p.shape[0])
         hist = (st.contacts.pairs, old_walls)
         if any(np.any(np.asarray(h)) for h in jax.tree.leaves(hist)):
             pairs, wall_hist = _remap_jit(st.nbrs, nbrs, *hist, walls.count)

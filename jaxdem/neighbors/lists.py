@@ -506,33 +506,37 @@ def remap_history(
     return new_pairs, _gather_history(walls, at, hit)
 
 
-def resize(nbrs: NeighborList, pairs: ContactHistory, walls: ContactHistory, cfg: NeighborConfig):
-    """Grow the lists to the capacities of ``cfg`` without losing any entry."""
-    k, n = nbrs.idx.shape
-
-    def grow(a, size, fill, axis=0):
-        pad = size - a.shape[axis]
-        if pad < 0:
-            raise InputError("resize only grows neighbour capacities")
-        widths = [(0, 0)] * a.ndim
-        widths[axis] = (0, pad)
-        return jnp.pad(a, widths, constant_values=fill)
-
+def _each_list(nbrs: NeighborList, cfg: NeighborConfig, to) -> NeighborList:
+    """``nbrs`` with each list replaced by ``to(list, capacity of cfg, padding value)``."""
+    n = nbrs.idx.shape[1]
     p, q = cfg.pair_capacity, cfg.wall_capacity
-    nbrs = eqx.tree_at(
+    return eqx.tree_at(
         lambda s: (s.idx, s.lo, s.hi, s.wall_p, s.wall_w),
         nbrs,
         (
-            grow(nbrs.idx, cfg.capacity, n),
-            grow(nbrs.lo, p, n),
-            grow(nbrs.hi, p, n),
-            grow(nbrs.wall_p, q, n),
-            grow(nbrs.wall_w, q, 0),
+            to(nbrs.idx, cfg.capacity, n),
+            to(nbrs.lo, p, n),
+            to(nbrs.hi, p, n),
+            to(nbrs.wall_p, q, n),
+            to(nbrs.wall_w, q, 0),
         ),
     )
-    pairs = jax.tree.map(lambda h: grow(h, p, 0), pairs)
-    walls = jax.tree.map(lambda h: grow(h, q, 0), walls)
-    return nbrs, pairs, walls
+
+
+def resize(nbrs: NeighborList, pairs: ContactHistory, walls: ContactHistory, cfg: NeighborConfig):
+    """Grow the lists to the capacities of ``cfg`` without losing any entry."""
+
+    def grow(a, size, fill):
+        pad = size - a.shape[0]
+        if pad < 0:
+            raise InputError("resize only grows neighbour capacities")
+        widths = [(0, 0)] * a.ndim
+        widths[0] = (0, pad)
+        return jnp.pad(a, widths, constant_values=fill)
+
+    pairs = jax.tree.map(lambda h: grow(h, cfg.pair_capacity, 0), pairs)
+    walls = jax.tree.map(lambda h: grow(h, cfg.wall_capacity, 0), walls)
+    return _each_list(nbrs, cfg, grow), pairs, walls
 
 
 def refits(nbrs: NeighborList, built: NeighborConfig, cfg: NeighborConfig) -> bool:
@@ -568,7 +572,6 @@ def refit(nbrs: NeighborList, built: NeighborConfig, cfg: NeighborConfig) -> Nei
     """
     if not refits(nbrs, built, cfg):
         raise InputError(f"the lists do not fit {cfg}: build them again at these capacities.")
-    n = nbrs.idx.shape[1]
 
     def to(a, size, fill):
         a = np.asarray(a)
@@ -577,18 +580,7 @@ def refit(nbrs: NeighborList, built: NeighborConfig, cfg: NeighborConfig) -> Nei
         pad = np.full((size - a.shape[0],) + a.shape[1:], fill, a.dtype)
         return jnp.asarray(np.concatenate([a, pad]))
 
-    p, q = cfg.pair_capacity, cfg.wall_capacity
-    return eqx.tree_at(
-        lambda s: (s.idx, s.lo, s.hi, s.wall_p, s.wall_w),
-        nbrs,
-        (
-            to(nbrs.idx, cfg.capacity, n),
-            to(nbrs.lo, p, n),
-            to(nbrs.hi, p, n),
-            to(nbrs.wall_p, q, n),
-            to(nbrs.wall_w, q, 0),
-        ),
-    )
+    return _each_list(nbrs, cfg, to)
 
 
 def empty(n: int, cfg: NeighborConfig, n_walls: int, dtype) -> NeighborList:
