@@ -132,7 +132,7 @@ def one(n: int, chunk: int, repeats: int, dtype_name: str) -> dict:
     import jax
 
     import jaxdem as jd
-    from jaxdem.internal import build_neighbors, compiled_chunk, remap_history
+    from jaxdem.internal import build_neighbors, compiled_chunk, release_freed, remap_history
 
     jax.block_until_ready(jax.numpy.zeros(1) + 1)  # the runtime up, before any system
     base = peak_rss_mb()
@@ -142,7 +142,8 @@ def one(n: int, chunk: int, repeats: int, dtype_name: str) -> dict:
     jax.block_until_ready(sim.state.pos)
     create_s = time.perf_counter() - t0
 
-    def advance(s):
+    def advance(s):  # as Simulation.run does per chunk
+        release_freed(s)
         return dataclasses.replace(s, state=compiled_chunk(s, chunk)(s.state))
 
     # Compilation timed on its own: at 10^6 spheres the chunk's own time (~75 s)

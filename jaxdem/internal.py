@@ -6,7 +6,8 @@ deprecation. ``import jaxdem`` does not import this module, and nothing in
 the package imports it; the benchmarks (``benchmarks/*.py``) import from it
 instead of from private modules (``tests/test_architecture.py`` checks).
 
-- :func:`compiled_chunk`: what :meth:`jaxdem.Simulation.run` executes per chunk.
+- :func:`compiled_chunk`: what :meth:`jaxdem.Simulation.run` executes per chunk;
+  ``release_freed``: what it calls before each (:mod:`jaxdem.engine.heap`).
 - :func:`scan_steps`: the steps with the parameters traced, as
   :func:`jaxdem.advance` runs them (pure; ``vmap`` and ``grad`` through it).
 - Force assembly (:mod:`jaxdem.engine.forces`): ``accelerations``,
@@ -29,6 +30,7 @@ instead of from private modules (``tests/test_architecture.py`` checks).
 from __future__ import annotations
 
 from .engine.forces import accelerations, contact_forces, gravity_field
+from .engine.heap import release_freed
 from .engine.runner import _scan, _specialized
 from .gravity import tree as gravity_tree
 from .gravity.field import gravity_accelerations
@@ -44,6 +46,7 @@ from .scenarios.collapse import Collapse
 
 __all__ = [
     "compiled_chunk",
+    "release_freed",
     "scan_steps",
     "accelerations",
     "contact_forces",

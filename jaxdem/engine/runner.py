@@ -19,6 +19,7 @@ from .._errors import InputError, NonFiniteError, OverlapError, OverlapWarning
 from .capacity import grow, resize_state
 from .compiler import jit
 from .faults import describe_nonfinite, first_nonfinite_step
+from .heap import release_freed
 from .integrate import impulse_step
 from .system import resolved
 
@@ -272,6 +273,7 @@ def drive(
         while done < n_steps:
             n = min(chunk, n_steps - done)
             start = _reset_overlap(x) if prepare is None else prepare(_reset_overlap(x))
+            release_freed(start)  # the last chunk's input and temporaries (``heap.py``)
             new = advance_chunk(start, n)
             while bool((nbrs := lists(new)).overflow):
                 start = resize(start, grow(start.system.neighbors, nbrs))

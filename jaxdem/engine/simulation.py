@@ -30,6 +30,7 @@ from . import checks
 from .capacity import HEADROOM, fit, grow
 from .compiler import jit
 from .forces import accelerations, body_forces, gravity_field, inline_field
+from .heap import release_freed
 from .integrate import impulse_step, initial_history
 from .state import Diagnostics, State
 from .system import SWITCHES, Params, System, resolved, switch_value
@@ -518,22 +519,28 @@ class Simulation(eqx.Module):
 
         # 2. Build: arrays, bodies, lists (compiled), then the checks that need them.
         state = state_of(arrays)
+        del arrays  # its float64 host copies, before the build's peak
         if body_ids is not None:
             state = _with_bodies(state)
         walls = no_walls(material) if walls is None else walls
+        real = state.pos.dtype
         if point_masses is not None:
             state = dataclasses.replace(
-                state, points=jax.tree.map(lambda x: jnp.asarray(x, state.pos.dtype), point_masses)
+                state, points=jax.tree.map(lambda x: jnp.asarray(x, real), point_masses)
             )
         params = Params(
             material=material, walls=walls, gravity=gravity, dt=dt, G=G, softening=softening
         )
-        params = jax.tree.map(lambda x: jnp.asarray(x, state.pos.dtype), params)
+        params = jax.tree.map(lambda x: jnp.asarray(x, real), params)
         system = System(neighbors=cfg, model=model, rotation=rotation, gravity=grav)
-        sim = cls(state=state, params=params, system=system).rebuild_neighbors()
+        sim = cls(state=state, params=params, system=system)
+        del state  # its first, empty lists
+        sim = sim.rebuild_neighbors()
         checks.check_initial_overlaps(sim)
         checks.check_precision(sim.state, sim.params)
-        return sim.initialized()
+        sim = sim.initialized()
+        release_freed(sim)  # creation's host arrays and build temporaries (``heap.py``)
+        return sim
 
     # -- neighbour allocation -------------------------------------------------
     def rebuild_neighbors(self, *, headroom: float = HEADROOM) -> Simulation:
@@ -599,8 +606,9 @@ class Simulation(eqx.Module):
     def initialized(self) -> Simulation:
         """Accelerations at the current positions (the history is not advanced)."""
         sim = self.with_gravity_plan()
-        state = _initialized_jit(sim.state, sim.params, resolved(sim.system, sim.params))
-        return dataclasses.replace(sim, state=state)
+        s = sim.state
+        new = _initialized_jit(s, sim.params, resolved(sim.system, sim.params))
+        return dataclasses.replace(sim, state=_with_initial(s, new))
 
     def with_gravity_plan(self, *, rebuild: bool = False) -> Simulation:
         """Build the fast gravity tree's plan if it is missing or particles moved too far.
@@ -665,23 +673,47 @@ def _zeros(hist, size: int):
 
 
 @jax.jit
-def _initialized_jit(s: State, params, system) -> State:
+def _initialized_jit(s: State, params, system) -> dict:
+    """The accelerations (and field) at the current positions: only the new arrays.
+
+    The state itself is not an output: returning it would copy every one of its
+    buffers (about 280 bytes a sphere) while the input is still alive, which
+    was a third of the peak memory of creating 10^6 spheres.
+    """
+    out = {}
     field = gravity_field(s, params, system) if system.gravity is not None else None
     if field is not None:
-        s = dataclasses.replace(s, field_acc=field)
+        out["field_acc"] = field
         if s.points is not None:
             pts = s.points
-            acc_p = point_mass_accelerations(pts, s.pos, s.mass, params.G, params.softening)
-            s = dataclasses.replace(s, points=dataclasses.replace(pts, acc=acc_p))
+            out["points_acc"] = point_mass_accelerations(
+                pts, s.pos, s.mass, params.G, params.softening
+            )
     inline = field if inline_field(system) else None
     if s.bodies is not None:
-        b = s.bodies
-        arm = quat_rotate(b.quat[s.body], b.offsets)
-        f, t, _, diag = body_forces(s, params, system, s.vel, s.spin, s.time, arm, inline)
-        bodies = dataclasses.replace(b, force=f, torque=t)
-        return dataclasses.replace(s, bodies=bodies, diagnostics=diag)
-    acc, ang_acc, _, diag = accelerations(s, params, system, s.vel, s.spin, s.time, inline)
-    return dataclasses.replace(s, acc=acc, ang_acc=ang_acc, diagnostics=diag)
+        arm = quat_rotate(s.bodies.quat[s.body], s.bodies.offsets)
+        out["force"], out["torque"], _, out["diagnostics"] = body_forces(
+            s, params, system, s.vel, s.spin, s.time, arm, inline
+        )
+        return out
+    out["acc"], out["ang_acc"], _, out["diagnostics"] = accelerations(
+        s, params, system, s.vel, s.spin, s.time, inline
+    )
+    return out
+
+
+def _with_initial(s: State, new: dict) -> State:
+    """``s`` with the arrays of :func:`_initialized_jit` in place."""
+    if "points_acc" in new:
+        s = dataclasses.replace(s, points=dataclasses.replace(s.points, acc=new["points_acc"]))
+    if "field_acc" in new:
+        s = dataclasses.replace(s, field_acc=new["field_acc"])
+    if "force" in new:
+        bodies = dataclasses.replace(s.bodies, force=new["force"], torque=new["torque"])
+        return dataclasses.replace(s, bodies=bodies, diagnostics=new["diagnostics"])
+    return dataclasses.replace(
+        s, acc=new["acc"], ang_acc=new["ang_acc"], diagnostics=new["diagnostics"]
+    )
 
 
 def _gravity_config(self_gravity, point_masses) -> Gravity | None:
