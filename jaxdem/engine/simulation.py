@@ -676,9 +676,10 @@ def _zeros(hist, size: int):
 def _initialized_jit(s: State, params, system) -> dict:
     """The accelerations (and field) at the current positions: only the new arrays.
 
-    The state itself is not an output: returning it would copy every one of its
-    buffers (about 280 bytes a sphere) while the input is still alive, which
-    was a third of the peak memory of creating 10^6 spheres.
+    The state itself is not an output: returning it copied every one of its
+    buffers (about 280 bytes a sphere) while the input was still alive, and
+    creating 10^6 spheres peaked at 1.66 GB, against 0.98 GB now
+    (``benchmarks/README.md``, "Peak memory at 10^6").
     """
     out = {}
     field = gravity_field(s, params, system) if system.gravity is not None else None
