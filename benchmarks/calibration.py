@@ -10,15 +10,17 @@ relative error over all recovered parameters.
 - (b) ``runout``: position over time of a bead launched along a floor,
   sliding then rolling to rest -> ``mu_s``, ``mu_r``;
 - (c) ``repose``: mean height and spread of the heaps of collapsed columns
-  of tetrahedral aggregates, averaged over ``--members`` random columns (and
-  ``--experiments`` independent "experiment" columns, default 2.5 times as
-  many) -> ``mu_s``, fitted by Gauss-Newton with the start's Jacobian (the
-  start evaluates 3 values of ``mu_s``, every later iteration one). Its precision is statistical;
-  the case reports ``members_for_goal``, the model's ensemble size at which
-  two standard deviations would fit inside the 2% goal with the same ratio
-  of experiment to model columns (``members * (2 std / (0.02 mu_s))^2``).
+  of tetrahedral aggregates -> ``mu_s``, fitted by ``calibrate(method=
+  "pooled")``: the start evaluates ``--members`` random columns at 3 values
+  of ``mu_s``, then ``--draws`` fresh sets of as many columns one value each,
+  against ``--experiments`` "experiment" columns (default draws x members).
+  Its precision is statistical; the case reports ``column_runs_for_goal``,
+  the number of experiment plus pooled model column runs (half each) at
+  which two standard deviations would fit inside the 2% goal, from the
+  per-column spread ``s`` this fit measured.
 
-    python benchmarks/calibration.py [--quick] [--cases rebound,runout,repose] [--members 448]
+    python benchmarks/calibration.py [--quick] [--cases rebound,runout,repose]
+        [--members 128] [--draws 24] [--seed 0]
 """
 
 from __future__ import annotations
@@ -35,22 +37,32 @@ def main():
         "--members",
         type=int,
         default=None,
-        help="repose: model columns (default 448; 8 quick)",
+        help="repose: model columns per draw (default 128; 8 quick)",
+    )
+    parser.add_argument(
+        "--draws",
+        type=int,
+        default=None,
+        help="repose: model draws after the start (default 24; 2 quick)",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="repose: seeds of the columns (default 0)"
     )
     parser.add_argument(
         "--experiments",
         type=int,
         default=None,
-        help="repose: experiment columns (default 2.5 x members)",
+        help="repose: experiment columns (default draws x members)",
     )
     args = parser.parse_args()
     dtype = apply_dtype(args.dtype)
     import jaxdem as jd
 
-    members = args.members or (8 if args.quick else 448)
-    # The experiment runs once, the model at 3 + 1-2 values of mu_s, so the variance
-    # s^2 (1 / E + 1 / M) per unit of cost is lowest near E = sqrt(5) M.
-    experiments = args.experiments or int(2.5 * members)
+    members = args.members or (8 if args.quick else 128)
+    draws = args.draws or (2 if args.quick else 24)
+    # The pooled fit's variance s^2 (1 / E + 1 / (draws M)) for a cost of
+    # E + (3 + draws) M column runs is lowest near E = draws M.
+    experiments = args.experiments or draws * members
     t_start = time.perf_counter()
 
     def report(it, params, loss):
@@ -61,7 +73,9 @@ def main():
         "runout": lambda: jd.runout_case(
             duration=0.6 if args.quick else 0.8, samples=60 if args.quick else 80, dtype=dtype
         ),
-        "repose": lambda: jd.repose_case(members=members, experiments=experiments, dtype=dtype),
+        "repose": lambda: jd.repose_case(
+            members=members, experiments=experiments, draws=draws, seed=args.seed, dtype=dtype
+        ),
     }
     results = {}
     for name in args.cases.split(","):
@@ -83,18 +97,19 @@ def main():
             "wall_s": round(fit.wall_s, 2),
         }
         if name == "repose":
-            results[name]["members"] = members
-            results[name]["experiments"] = experiments
-            # Gauss-Newton: the start (3 values of mu_s, a central difference) and
-            # one evaluation per iteration, of 1 value with the start's Jacobian, else 3.
-            per_iteration = 1 if case.options.get("jacobian") == "first" else 3
-            results[name]["model_evaluations"] = fit.iterations + 1
-            results[name]["mu_s_values_run"] = 3 + per_iteration * fit.iterations
-            results[name]["total_s"] = round(setup + fit.wall_s, 2)
-            results[name]["describe"] = case.describe
-            results[name]["members_for_goal"] = int(
-                members * (2 * fit.std["mu_s"] / (0.02 * case.truth["mu_s"])) ** 2
-            )
+            rep = results[name]
+            e_run = -(-experiments // members) * members  # whole batches of members
+            rep.update(members=members, draws=draws, experiments=e_run, seed=args.seed)
+            # The start (3 values of mu_s on draw 0), then one value per draw.
+            rep["mu_s_values_run"] = 3 + fit.iterations
+            rep["column_runs"] = e_run + members * (3 + fit.iterations)
+            rep["total_s"] = round(setup + fit.wall_s, 2)
+            rep["describe"] = case.describe
+            # std^2 = s^2 (1/E + 1/(draws M)); 2 std <= 2% with E = draws M = N / 2.
+            pooled = draws * members
+            s = fit.std["mu_s"] / (1 / e_run + 1 / pooled) ** 0.5
+            rep["per_column_s"] = round(s, 4)
+            rep["column_runs_for_goal"] = int((2 * 2 * s / (0.02 * case.truth["mu_s"])) ** 2)
         print(name, fit, flush=True)
     emit({
         "bench": "calibration",

@@ -54,6 +54,10 @@ def test_bad_input_is_refused_before_any_simulation():
         )
     with pytest.raises(ValueError, match="std_tol"):
         jd.calibrate(lambda p: p["e_n"], [0.5], {"e_n": 0.4}, std_tol=0.3)
+    bad_cases = [({"members": 1}, "members"), ({"draws": 1}, "draws"), ({"seed": -1}, "seed")]
+    for bad, match in bad_cases:
+        with pytest.raises(ValueError, match=match):
+            jd.repose_case(**bad)  # before any column is built or run
 
 
 def _staircase_ensemble(p):
@@ -142,6 +146,68 @@ def test_gauss_newton_with_the_first_jacobian_evaluates_values_only_after_the_st
         jd.calibrate(model, noisy, {"a": 0.5, "b": 1.0}, jacobian="first")
 
 
+def _noisy_staircase(seed):
+    """``model(p, draw)``: the staircase mean over 400 realizations drawn afresh per draw."""
+    calls = []
+
+    def batched(p, shifts):
+        jax.debug.callback(lambda a: calls.append(a.shape[0]), p["a"])
+        steps = jnp.floor(20.0 * p["a"][:, None] + shifts) / 20.0
+        mean = jnp.mean(steps, axis=1)  # expectation exactly a; noise ~ 0.025 / sqrt(400)
+        return jnp.stack([3.0 * mean + p["b"] ** 2, mean - p["b"]], axis=1)
+
+    fd = jd.finite_difference_model(batched, rel_step=0.1)
+    settle = jax.jit(fd)
+
+    def model(p, draw=0):
+        shifts = jnp.asarray(np.random.default_rng([seed, draw]).uniform(0.0, 1.0, 400))
+        return fd(p, shifts) if draw == 0 else settle(p, shifts)
+
+    return model, calls
+
+
+def test_pooled_fit_averages_independent_draws_and_its_std_is_their_scatter(x64):
+    """method='pooled' on a model whose draws are independent noise: the start runs
+    draw 0 at 2 n + 1 sets, then draws 1..K one set each; over 12 fits the
+    estimates scatter as their reported std says, which is well below one draw's
+    noise, and each fit lies within 3 std of the truth."""
+    truth = {"a": 0.41, "b": 1.5}  # 20 a = 8.2: a step 0.2 away, so draws differ
+    measured = np.array([3 * 0.41 + 1.5**2, 0.41 - 1.5])  # the model's expectation
+    sigma = np.full(2, 1e-5)  # a near-exact measurement: the model's noise dominates
+    fits, single = [], []
+    for seed in range(12):
+        model, calls = _noisy_staircase(seed)
+        fit = jd.calibrate(
+            model, measured, {"a": 0.52, "b": 1.05}, bounds={"a": (0.0, None)}, sigma=sigma,
+            method="pooled", max_iter=10,
+        )  # fmt: skip
+        assert calls == [5] + [1] * 10, calls
+        assert fit.iterations == 10 and fit.param_history.shape == (11, 2)
+        for k, v in truth.items():
+            assert abs(fit.params[k] - v) <= 3 * fit.std[k], fit
+        fits.append(fit)
+        # One draw's own root (a chord step from the truth) for comparison.
+        single.append(model({k: jnp.asarray(v) for k, v in truth.items()}, 99)[1] + 1.5)
+    a = np.array([f.params["a"] for f in fits])
+    std = np.mean([f.std["a"] for f in fits])
+    assert 0.5 < np.std(a, ddof=1) / std < 2.0, (np.std(a, ddof=1), std)
+    assert std < 0.6 * np.std(single, ddof=1), (std, np.std(single, ddof=1))
+
+
+def test_pooled_fit_refuses_what_it_cannot_use():
+    model, _ = _noisy_staircase(0)
+    kw = dict(method="pooled", max_iter=4)
+    for bad, match in [
+        (dict(), "needs sigma"),
+        (dict(sigma=0.01, std_tol=1.0), "takes no std_tol"),
+        (dict(sigma=0.01, jacobian="first"), "takes no std_tol or jacobian"),
+        (dict(sigma=0.01, max_iter=1), "max_iter >= 2"),
+        (dict(sigma=0.01, optimizer=optax.sgd(1.0)), "takes no optimizer"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            jd.calibrate(model, [2.0, -1.0], {"a": 0.5, "b": 1.0}, **{**kw, **bad})
+
+
 @pytest.mark.parametrize("sigma, accepted", [(0.5, True), (0.2, False)])
 def test_gauss_newton_accepts_a_worse_step_only_inside_the_noise(x64, sigma, accepted):
     """With std_tol and sigma, a step whose loss rose is kept if its RMS residual is
@@ -189,6 +255,11 @@ def test_case_c_repose_model_runs_and_differences(x64):
     value, slope = jax.jvp(case.model, (case.start,), ({"mu_s": jnp.asarray(1.0)},))
     assert value.shape == (2,) and np.all(np.isfinite(value)) and np.all(np.isfinite(slope))
     np.testing.assert_allclose(value, case.model(case.start), rtol=1e-9)
+    other = case.model(case.start, 1)  # a fresh draw of columns: other heaps
+    assert np.all(np.isfinite(other)) and not np.allclose(other, value, rtol=1e-6)
+    np.testing.assert_allclose(case.model(case.start, 1), other, rtol=1e-12)
+    fit = case.calibrate(max_iter=2)
+    assert fit.iterations == 2 and np.isfinite(fit.std["mu_s"]) and fit.std["mu_s"] > 0
 
 
 @pytest.mark.slow  # about a minute each on a cold compilation cache: the slow CI job

@@ -16,7 +16,7 @@ nbclient = pytest.importorskip("nbclient")
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 SMALL = {
-    "calibration.ipynb": "MAX_ITER, REPOSE_COLUMNS, REPOSE_STEPS = 2, 2, 400\n"
+    "calibration.ipynb": "MAX_ITER, REPOSE_COLUMNS, REPOSE_DRAWS, REPOSE_STEPS = 2, 2, 2, 400\n"
     "SWEEP_VALUES, SWEEP_STEPS = 2, 200",
     "rubble_piles.ipynb": "N_SPHERES, REALIZATIONS = 16, 1",
     "brazil_nut.ipynb": "N_GRAINS, CYCLES = 80, 1",

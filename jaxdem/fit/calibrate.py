@@ -16,7 +16,9 @@ Where the pathwise derivative of an outcome means nothing (a settled heap:
 its final shape is a staircase in ``mu_s``, flat where every contact sticks
 and jumping where one slips, and chaotic across realizations),
 :func:`finite_difference_model` gives a model of ensemble means whose
-derivative is a central difference over a finite step instead.
+derivative is a central difference over a finite step instead, and where
+each evaluation of such a mean is a fresh random draw, ``method="pooled"``
+averages the roots the draws point to (see :func:`calibrate`).
 """
 
 from __future__ import annotations
@@ -225,7 +227,8 @@ def calibrate(
             (forward for up to 8 parameters, unless the model has a
             reverse-only piece such as the adaptive rotation solvers of
             aggregates, ``rotation="tsit5"``).
-        method: ``"optax"`` (default: ``optimizer`` steps on the loss) or
+        method: ``"optax"`` (default: ``optimizer`` steps on the loss),
+            ``"pooled"`` (a stochastic model, below) or
             ``"gauss-newton"``: damped Gauss-Newton (Levenberg-Marquardt)
             steps ``(J^T J + lambda diag(J^T J)) du = -J^T r`` from the
             Jacobian of the residuals, one model evaluation with its
@@ -250,6 +253,28 @@ def calibrate(
             :func:`finite_difference_model` of n parameters costs 2 n + 1)
             and whose slope changes little over the fit; the covariance
             then comes from the start's Jacobian.
+
+    ``method="pooled"``: for a model whose every evaluation is a noisy draw,
+    e.g. a mean over an ensemble of random initial states, the model is
+    called ``model(params, draw)`` with ``draw`` a Python int, each draw an
+    independent realization of its randomness (the same draw giving the same
+    result). The start evaluates draw 0 and its Jacobian ``J``; iteration
+    ``k = 1 .. max_iter`` evaluates draw ``k`` (values only, outside
+    ``jax.jit``, so the model may build each draw's random inputs on the
+    host; jit its heavy part with those inputs as arguments) at the current
+    estimate ``u_k`` and takes the root the start's slope points to,
+    ``v_k = u_k - J^+ r_k``. The estimate is the mean of ``v_1 .. v_k``
+    (stochastic approximation with averaging, Polyak and Juditsky 1992,
+    SIAM J. Control Optim. 30(4), 838) and the next ``u``: the model's noise
+    falls as ``1 / k`` in variance, where a Gauss-Newton or chord iteration
+    keeps that of its last evaluation. ``sigma`` is required and is the
+    measurement's standard error alone; the covariance is ``(J^T J)^-1``
+    (the measurement's share) plus the sample covariance of the ``v_k``
+    over ``k`` (the model's share, estimated from the draws), so
+    ``max_iter >= 2``. The draw-0 start is left out of the mean (it is far
+    from the root, where the start's slope may be off). The fit always
+    runs ``max_iter`` draws; ``converged`` says whether the last draw moved
+    the estimate by less than one standard deviation.
     """
     t0 = time.perf_counter()
     names = tuple(initial)
@@ -265,10 +290,22 @@ def calibrate(
             raise InputError(f"calibrate: initial {k} = {initial[k]} lies outside its bounds {tr}.")
     if mode not in ("auto", "forward", "reverse"):
         raise InputError(f"calibrate: mode must be 'auto', 'forward' or 'reverse', got {mode!r}.")
-    if method not in ("optax", "gauss-newton"):
-        raise InputError(f"calibrate: method must be 'optax' or 'gauss-newton', got {method!r}.")
-    if method == "gauss-newton" and optimizer is not None:
-        raise InputError("calibrate: method='gauss-newton' takes no optimizer; drop one of them.")
+    if method not in ("optax", "gauss-newton", "pooled"):
+        raise InputError(
+            f"calibrate: method must be 'optax', 'gauss-newton' or 'pooled', got {method!r}."
+        )
+    if method != "optax" and optimizer is not None:
+        raise InputError(f"calibrate: method={method!r} takes no optimizer; drop one of them.")
+    if method == "pooled" and (sigma is None or std_tol is not None or jacobian != "each"):
+        raise InputError(
+            "calibrate: method='pooled' needs sigma (the measurement's standard error) and takes "
+            "no std_tol or jacobian (it keeps the start's Jacobian and runs max_iter draws)."
+        )
+    if method == "pooled" and not (isinstance(max_iter, int) and max_iter >= 2):
+        raise InputError(
+            f"calibrate: method='pooled' needs max_iter >= 2 draws (the spread of the draws "
+            f"gives the model's share of the uncertainty), got {max_iter!r}."
+        )
     if jacobian not in ("each", "first"):
         raise InputError(f"calibrate: jacobian must be 'each' or 'first', got {jacobian!r}.")
     if jacobian != "each" and method != "gauss-newton":
@@ -302,16 +339,16 @@ def calibrate(
             k: tr.forward(u[i]) for i, (k, tr) in enumerate(zip(names, transforms, strict=True))
         }
 
-    def residuals_of(p: dict):
-        pred = jnp.asarray(model(p))
+    def residuals_of(p: dict, draw: int | None = None):
+        pred = jnp.asarray(model(p) if draw is None else model(p, draw))
         if pred.shape != measured.shape:
             raise InputError(
                 f"calibrate: model returned shape {pred.shape}, measured has {measured.shape}."
             )
         return (pred - measured) / sigma
 
-    def residuals_u(u):
-        return residuals_of(physical(u)).ravel()
+    def residuals_u(u, draw: int | None = 0 if method == "pooled" else None):
+        return residuals_of(physical(u), draw).ravel()
 
     def plain_loss(u):
         r = residuals_u(u)
@@ -330,7 +367,15 @@ def calibrate(
     def as_floats(u):
         return {k: float(v) for k, v in physical(u).items()}
 
-    if method == "gauss-newton":
+    if method == "pooled":
+        u, r, cov_u, losses, history, it, converged = _pooled(
+            residuals_u, u, forward, stop, as_floats, callback
+        )
+        d = np.asarray(jax.jacfwd(lambda v: jnp.stack(list(physical(v).values())))(u), np.float64)
+        cov = d @ cov_u @ d.T
+        p_opt = physical(u)
+        r = r.reshape(measured.shape)
+    elif method == "gauss-newton":
         u, r, jac, losses, history, it, converged = _gauss_newton(
             residuals_u, u, forward, stop, sigma_given, as_floats, callback, jacobian == "first"
         )
@@ -529,6 +574,52 @@ def _gauss_newton(residuals_u, u, forward, stop, sigma_given, as_floats, callbac
     return u, r, jac, losses, history, it, converged
 
 
+def _pooled(residuals_u, u, forward, stop, as_floats, callback):
+    """Stochastic approximation with averaging (``method="pooled"`` of :func:`calibrate`).
+
+    Returns ``(u, r, C_u, losses, history, iterations, converged)``: the mean
+    ``u`` of the draws' roots, the pooled residuals there, its covariance, and
+    per draw the pooled loss and estimate.
+    """
+    start = functools.partial(residuals_u, draw=0)
+    if forward:
+        evaluate = jit(lambda v: _value_and_jacfwd(start, v))
+    else:
+        evaluate = jit(lambda v: (start(v), jax.jacrev(start)(v)))
+    r0, jac = (np.asarray(x, np.float64) for x in evaluate(u))
+    if not np.all(np.isfinite(r0)) or not np.all(np.isfinite(jac)):
+        raise _non_finite(0, as_floats(u))
+    dtype = u.dtype
+    pinv = np.linalg.pinv(jac)
+    u0 = np.asarray(u, np.float64)
+    losses, history = [0.5 * float(r0 @ r0)], [as_floats(u)]
+    point = u0 - pinv @ r0
+    points, values, roots = [], [], []
+    converged, est, r_hat, step = False, u0, r0, np.zeros_like(u0)
+    for k in range(1, stop.max_iter + 1):
+        r_k = np.asarray(residuals_u(jnp.asarray(point, dtype), draw=k), np.float64)
+        if not np.all(np.isfinite(r_k)):
+            raise _non_finite(k, as_floats(jnp.asarray(point, dtype)))
+        points.append(point)
+        values.append(r_k)
+        roots.append(point - pinv @ r_k)
+        new = np.mean(roots, axis=0)
+        step, est = new - est, new
+        # The pooled model at the estimate: each draw's residuals carried there
+        # along the start's slope, averaged.
+        r_hat = np.mean([r + jac @ (est - p) for r, p in zip(values, points, strict=True)], axis=0)
+        losses.append(0.5 * float(r_hat @ r_hat))
+        history.append(as_floats(jnp.asarray(est, dtype)))
+        if callback is not None:
+            callback(k, history[-1], losses[-1])
+        point = est
+    cov = np.linalg.pinv(jac.T @ jac) + np.cov(np.asarray(roots).T, ddof=1).reshape(
+        (u0.size, u0.size)
+    ) / len(roots)
+    converged = bool(np.all(np.abs(step) <= np.sqrt(np.maximum(np.diag(cov), 0.0))))
+    return jnp.asarray(est, dtype), r_hat, cov, losses, history, stop.max_iter, converged
+
+
 def _covariance(jac, loss: float, sigma_given: bool) -> np.ndarray:
     """``s^2 (J^T J)^-1`` (pseudo-inverse if singular), ``s^2 = 2 L / (m - n)`` without sigma."""
     jac = np.asarray(jac, np.float64)
@@ -558,14 +649,18 @@ def finite_difference_model(batched_model: Callable[[dict], jax.Array], rel_step
     larger than its steps, and a difference over a finite step sees that.
 
     Args:
-        batched_model: ``batched_model(params) -> (K, ...)`` for ``params``
-            a dict of ``(K,)`` arrays: K parameter sets evaluated in one call
-            (e.g. one :class:`jaxdem.Ensemble` of K x members).
+        batched_model: ``batched_model(params, *inputs) -> (K, ...)`` for
+            ``params`` a dict of ``(K,)`` arrays: K parameter sets evaluated
+            in one call (e.g. one :class:`jaxdem.Ensemble` of K x members).
+            ``inputs`` (none by default) are passed through unchanged and not
+            differentiated: the random initial states of one draw, so that
+            one compilation serves every draw of a stochastic model.
         rel_step: the step of parameter ``p_i`` is ``rel_step * |p_i|``
             (``rel_step`` where ``p_i = 0``).
 
     Returns:
-        ``model(params) -> (...)`` for a dict of scalars. Its JVP evaluates
+        ``model(params, *inputs) -> (...)`` for a dict of scalars. Its JVP
+        (in ``params``) evaluates
         ``batched_model`` once at ``2 n + 1`` parameter sets (``p`` and
         ``p +- h_i e_i`` for the n parameters) and returns
         ``sum_i t_i (f(p + h_i e_i) - f(p - h_i e_i)) / (2 h_i)``; reverse
@@ -575,22 +670,22 @@ def finite_difference_model(batched_model: Callable[[dict], jax.Array], rel_step
     if not rel_step > 0:
         raise InputError(f"finite_difference_model: rel_step must be > 0, got {rel_step!r}.")
 
-    def one(p: dict):
+    def one(p: dict, *inputs):
         batch = {k: jnp.reshape(v, (1,)) for k, v in p.items()}
-        return batched_model(batch)[0]
+        return batched_model(batch, *inputs)[0]
 
     model = jax.custom_jvp(one)
 
     @model.defjvp
     def _jvp(primals, tangents):
-        (p,), (t,) = primals, tangents
+        (p, *inputs), (t, *_) = primals, tangents
         names = list(p)
         n = len(names)
         vec = jnp.stack([jnp.asarray(p[k]) for k in names])
         h = rel_step * jnp.where(vec == 0, 1.0, jnp.abs(vec))
         shifts = jnp.concatenate([jnp.zeros((1, n), vec.dtype), jnp.diag(h), -jnp.diag(h)])
         points = vec[None, :] + shifts  # (2n + 1, n): p, p + h_i e_i, p - h_i e_i
-        out = batched_model({k: points[:, i] for i, k in enumerate(names)})
+        out = batched_model({k: points[:, i] for i, k in enumerate(names)}, *inputs)
         slopes = (out[1 : n + 1] - out[n + 1 :]) / h.reshape((n,) + (1,) * (out.ndim - 1))
         tan = jnp.stack([jnp.asarray(t[k], vec.dtype) for k in names])
         return out[0], jnp.tensordot(tan, slopes, axes=1) / 2

@@ -27,6 +27,7 @@ from .. import shapes as _shapes
 from .._errors import InputError
 from ..engine.compiler import jit
 from ..engine.ensemble import _CAPACITIES, Ensemble, set_param
+from ..engine.packing import _SHARED as _CLOCKS
 from ..engine.runner import trajectory
 from ..engine.simulation import Simulation
 from ..neighbors.lists import NeighborSearch
@@ -46,7 +47,9 @@ class Case:
 
     Attributes:
         name: short label.
-        model: ``model(params: dict) -> prediction`` (differentiable).
+        model: ``model(params: dict) -> prediction`` (differentiable); a
+            stochastic one (case c) also takes ``model(params, draw)``, each
+            draw a fresh realization (see ``calibrate(method="pooled")``).
         truth: the hidden parameters that made ``measured``.
         start: where the fit starts (30% off the truth).
         bounds: per parameter, for :func:`jaxdem.calibrate`.
@@ -231,11 +234,13 @@ def repose_case(
     *,
     members: int = 32,
     experiments: int | None = None,
+    draws: int = 8,
     grid: tuple = (2, 2, 4),
     shape: str = "tetrahedron",
     steps: int = 10_000,
     rel_step: float = 0.1,
     offset: float = 0.3,
+    seed: int = 0,
     progress: bool = False,
     dtype=None,
 ) -> Case:
@@ -248,36 +253,46 @@ def repose_case(
     within the stability limit of the lightest rigid contact, see
     jaxdem.engine.checks). The friction coefficient (grains and floor) sets
     how far the column spreads. The measurement is the mean over
-    ``experiments`` random columns (default ``2 * members``) of the settled
-    heap's mean grain height and RMS radius; ``sigma`` is its standard
-    error, combined with the model's own.
+    ``experiments`` random columns (default ``draws * members``, rounded up
+    to whole batches of ``members``) of the settled heap's mean grain height
+    and RMS radius; ``sigma`` is its standard error.
 
-    The model is the same mean over ``members`` other random columns, so
-    model and "experiment" differ by sampling noise, as a real measurement
-    would. Each parameter set runs all the model's columns from the same
-    initial states (common random numbers) as one packed system
-    (``Ensemble.advance(shared=...)``). A single heap is useless for
-    gradients: its shape is a staircase in ``mu_s`` (flat while the
-    contacts stick, a jump where one slips; see docs/gradients.md), so the
-    model's derivative is a central difference over ``rel_step`` (see
-    :func:`jaxdem.finite_difference_model`), and the fit is Gauss-Newton
-    with the start's Jacobian (``calibrate(method="gauss-newton",
-    jacobian="first")``): the start runs 3 values of ``mu_s``, each later
-    iteration one, and the fit stops once its next step is inside one
-    standard deviation.
+    The model is stochastic: ``model(params, draw=0)`` is the same mean over
+    ``members`` other random columns, a fresh set for every ``draw`` (column
+    seeds ``draw * members`` on, the experiment's from 10^7, all shifted by
+    ``seed * 10^9``), so model and "experiment" differ by sampling
+    noise, as a real measurement would. Each parameter set runs all of a
+    draw's columns from the same initial states (common random numbers) as
+    one packed system (``Ensemble.advance(shared=...)``), and every draw (and
+    every experiment batch) runs through one compilation, its columns'
+    states an argument. A single heap is useless for gradients: its shape is
+    a staircase in ``mu_s`` (flat while the contacts stick, a jump where one
+    slips; see docs/gradients.md), so the model's derivative is a central
+    difference over ``rel_step`` (see :func:`jaxdem.finite_difference_model`).
 
-    The precision is statistical: one column's heap pins ``mu_s`` to
-    ``s`` = 0.05-0.1 (measured; the 448-column fit's covariance gives 0.10;
-    benchmarks/README.md, "Calibration case (c)"), so the fit's standard
-    deviation is about ``s sqrt(1 / members + 1 / experiments)``; two
-    standard deviations inside 2% of ``mu_s`` = 0.3 take about 2400 columns
-    a side at ``s`` = 0.1.
+    The fit (``options``) is ``calibrate(method="pooled", max_iter=draws)``:
+    the start runs draw 0 at 3 values of ``mu_s`` (the central difference),
+    then draws ``1 .. draws`` one value each, and the estimate is the mean
+    of the roots the draws point to, so every column run near the root
+    counts. Its standard deviation is about ``s sqrt(1 / experiments + 1 /
+    (draws members))``, with ``s`` the spread of one column's heap in units
+    of ``mu_s`` (0.10-0.11 measured; benchmarks/README.md, "Calibration case
+    (c)"): two standard deviations inside 2% of ``mu_s`` = 0.3 take about
+    ``experiments = draws * members`` = 2700 columns at ``s`` = 0.11.
     """
     radius, dt = 0.005, 5e-5
     grain = _shapes.get_shape(shape, radius=radius)
-    experiments = 2 * members if experiments is None else int(experiments)
-    if members < 2 or experiments < 2:
-        raise InputError("repose_case: members and experiments must each be >= 2 (a spread).")
+    if members < 2:
+        raise InputError("repose_case: members must be >= 2 (a spread).")
+    if isinstance(seed, bool) or int(seed) != seed or seed < 0:
+        raise InputError(f"repose_case: seed must be an integer >= 0, got {seed!r}.")
+    if isinstance(draws, bool) or int(draws) != draws or draws < 2:
+        raise InputError(f"repose_case: draws must be an integer >= 2, got {draws!r}.")
+    experiments = draws * members if experiments is None else int(experiments)
+    if experiments < 2:
+        raise InputError("repose_case: experiments must be >= 2 (a spread).")
+    batches = -(-experiments // members)
+    experiments = batches * members
     n_grains = int(np.prod(grid))
     body_ids = np.repeat(np.arange(n_grains), grain.n_spheres)
     mat = Material(k_n=5e4, e_n=0.1, mu_s=mu_s)
@@ -286,9 +301,9 @@ def repose_case(
     # default 0.2, in separate processes, so within this machine's two speeds).
     search = NeighborSearch(skin=0.4 * radius)
 
-    def column_sim(seed):
+    def column_sim(j):
         return Simulation.create(
-            _column(grain, grid, seed), radius, density=2500.0, material=mat,
+            _column(grain, grid, int(seed) * 10**9 + j), radius, density=2500.0, material=mat,
             walls=plane((0, 0, 0), (0, 0, 1), mat), gravity=(0, 0, -G), dt=dt, body_ids=body_ids,
             neighbors=search, dtype=dtype,
         )  # fmt: skip
@@ -299,9 +314,8 @@ def repose_case(
         return ens.run(steps, chunk=max(steps // 5, 1), progress=progress)
 
     # Lists large enough for the friction range of a fit: those of a few columns
-    # at either end of the range, with a margin. Sized before the experiment runs,
-    # so that neither it nor the model grows its lists (a recompilation and a
-    # chunk run again each time).
+    # at either end of the range, with a margin. Sized before anything else runs,
+    # so that no draw grows its lists (a recompilation and a chunk run again).
     probe = Ensemble.stack([column_sim(j) for j in range(min(members, 16))])
     grown = [
         settled(probe, v).system.neighbors
@@ -312,33 +326,59 @@ def repose_case(
         **{f: int(1.5 * max(getattr(g, f) for g in grown)) + 1 for f in _CAPACITIES},
     )  # fmt: skip
 
-    # The experiment: `experiments` columns at the true mu_s (seeds apart from the model's).
-    lab = Ensemble.stack(
-        [column_sim(10_000 + j).with_neighbor_config(cfg) for j in range(experiments)]
-    )
-    lab = settled(lab, mu_s)
-    heaps = np.asarray(jax.vmap(_heap)(lab.state), np.float64)
-    measured = heaps.mean(axis=0)
-    spread = heaps.std(axis=0, ddof=1)
-    sigma = spread * np.sqrt(1.0 / experiments + 1.0 / members)
+    def columns(first_seed):
+        return Ensemble.stack(
+            [column_sim(first_seed + j).with_neighbor_config(cfg) for j in range(members)]
+        )
 
-    template = Ensemble.stack([column_sim(j).with_neighbor_config(cfg) for j in range(members)])
+    template = columns(0)
     one = template.member(0).params
 
-    def heaps_at(value):
-        ens = template.advance(steps, shared=set_param(one, "mu_s", value), throw=False)
-        out = jnp.mean(jax.vmap(_heap)(ens.state), axis=0)
+    def heaps_at(state, value):
+        """(members, 2) heaps of the columns ``state`` settled at ``mu_s = value``."""
+        # Fresh columns start at the template's clocks: kept concrete under jit, so
+        # that the members can still be packed (with traced clocks, which packing
+        # must compare, advance falls back to vmap: 3-4x slower here).
+        clocks = {f: getattr(template.state, f) for f in _CLOCKS}
+        ens = dataclasses.replace(template, state=dataclasses.replace(state, **clocks))
+        ens = ens.advance(steps, shared=set_param(one, "mu_s", value), throw=False)
+        heaps = jax.vmap(_heap)(ens.state)
         # A list that overflowed dropped contacts: poison the result rather than fit it.
-        return jnp.where(jnp.any(ens.state.nbrs.overflow), jnp.nan, out)
+        return jnp.where(jnp.any(ens.state.nbrs.overflow), jnp.nan, heaps)
 
-    def batched(p):
+    def batched(p, state):
         # One parameter set after another, each all columns packed into one system.
-        return jax.lax.map(heaps_at, p["mu_s"])
+        return jax.lax.map(lambda v: jnp.mean(heaps_at(state, v), axis=0), p["mu_s"])
+
+    mean_heap = finite_difference_model(batched, rel_step)
+    settle_draw = jit(mean_heap)  # one compilation for every draw (states an argument)
+    settle_columns = jit(heaps_at)
+    last = {}  # the latest draw's columns, built on the host when first asked for
+
+    def model(p, draw: int = 0):
+        if draw == 0:
+            return mean_heap(p, template.state)
+        if last.get("draw") != draw:
+            last.update(draw=draw, state=columns(draw * members).state)
+        return settle_draw(p, last["state"])
+
+    # The experiment: batches of `members` columns at the true mu_s (seeds apart
+    # from every draw's), through the same compiled step as the model's draws.
+    heaps = []
+    for b in range(batches):
+        lab = columns(10_000_000 + b * members)
+        h = np.asarray(settle_columns(lab.state, jnp.asarray(mu_s, template.state.pos.dtype)))
+        if not np.all(np.isfinite(h)):  # lists overflowed: grow them and run it again
+            h = np.asarray(jax.vmap(_heap)(settled(lab, mu_s).state))
+        heaps.append(h)
+    heaps = np.concatenate(heaps).astype(np.float64)
+    measured = heaps.mean(axis=0)
+    sigma = heaps.std(axis=0, ddof=1) / np.sqrt(experiments)
 
     truth = {"mu_s": mu_s}
     return Case(
         name="repose",
-        model=finite_difference_model(batched, rel_step),
+        model=model,
         truth=truth,
         start={"mu_s": mu_s * (1 + offset)},
         bounds={"mu_s": (0.0, None)},
@@ -349,9 +389,5 @@ def repose_case(
             f"{grid} columns of {shape}s, after {steps * dt:.2g} s"
         ),
         sigma=sigma,
-        # Gauss-Newton with the start's Jacobian (later iterations evaluate one
-        # value of mu_s, not three), stopping once the next step is below one
-        # standard deviation: every evaluation carries its own sampling noise, so
-        # smaller steps only reshuffle it (or once the RMS residual is 0.1 sigma).
-        options={"method": "gauss-newton", "jacobian": "first", "std_tol": 1.0, "atol": 0.1},
+        options={"method": "pooled", "max_iter": int(draws)},
     )
