@@ -367,21 +367,20 @@ def calibrate(
     def as_floats(u):
         return {k: float(v) for k, v in physical(u).items()}
 
-    if method == "pooled":
-        u, r, cov_u, losses, history, it, converged = _pooled(
-            residuals_u, u, forward, stop, as_floats, callback
-        )
+    if method in ("pooled", "gauss-newton"):
+        if method == "pooled":
+            u, r, cov_u, losses, history, it, converged = _pooled(
+                residuals_u, u, forward, stop, as_floats, callback
+            )
+        else:
+            u, r, jac, losses, history, it, converged = _gauss_newton(
+                residuals_u, u, forward, stop, sigma_given, as_floats, callback,
+                jacobian == "first",
+            )  # fmt: skip
+            cov_u = _covariance(jac, losses[-1], sigma_given)  # from the last Jacobian in u
+        # Covariance in p: C_p = D C_u D, D = dp/du.
         d = np.asarray(jax.jacfwd(lambda v: jnp.stack(list(physical(v).values())))(u), np.float64)
         cov = d @ cov_u @ d.T
-        p_opt = physical(u)
-        r = r.reshape(measured.shape)
-    elif method == "gauss-newton":
-        u, r, jac, losses, history, it, converged = _gauss_newton(
-            residuals_u, u, forward, stop, sigma_given, as_floats, callback, jacobian == "first"
-        )
-        # Covariance in p from the last Jacobian in u: C_p = D C_u D, D = dp/du.
-        d = np.asarray(jax.jacfwd(lambda v: jnp.stack(list(physical(v).values())))(u), np.float64)
-        cov = d @ _covariance(jac, losses[-1], sigma_given) @ d.T
         p_opt = physical(u)
         r = r.reshape(measured.shape)
     else:
@@ -498,6 +497,13 @@ def _value_and_jacfwd(f, x):
     return y, jac
 
 
+def _value_and_jacobian(f, forward: bool):
+    """``v -> (f(v), df/dv)`` compiled, in forward mode (:func:`_value_and_jacfwd`) or reverse."""
+    if forward:
+        return jit(lambda v: _value_and_jacfwd(f, v))
+    return jit(lambda v: (f(v), jax.jacrev(f)(v)))
+
+
 def _supports_forward(f, x) -> bool:
     """Whether ``f`` can be differentiated in forward mode (traced, not run).
 
@@ -521,10 +527,7 @@ def _gauss_newton(residuals_u, u, forward, stop, sigma_given, as_floats, callbac
     (divided by 10, to zero below 1e-6). Returns ``(u, r, J, losses, history,
     iterations, converged)`` at the last accepted point.
     """
-    if forward:
-        evaluate = jit(lambda v: _value_and_jacfwd(residuals_u, v))
-    else:
-        evaluate = jit(lambda v: (residuals_u(v), jax.jacrev(residuals_u)(v)))
+    evaluate = _value_and_jacobian(residuals_u, forward)
     values = jit(residuals_u)
     # Inside the noise: with sigma given, residuals of pure noise have RMS 1.
     noise_loss = 0.5 * stop.m if (sigma_given and stop.std_tol is not None) else -np.inf
@@ -581,11 +584,7 @@ def _pooled(residuals_u, u, forward, stop, as_floats, callback):
     ``u`` of the draws' roots, the pooled residuals there, its covariance, and
     per draw the pooled loss and estimate.
     """
-    start = functools.partial(residuals_u, draw=0)
-    if forward:
-        evaluate = jit(lambda v: _value_and_jacfwd(start, v))
-    else:
-        evaluate = jit(lambda v: (start(v), jax.jacrev(start)(v)))
+    evaluate = _value_and_jacobian(functools.partial(residuals_u, draw=0), forward)
     r0, jac = (np.asarray(x, np.float64) for x in evaluate(u))
     if not np.all(np.isfinite(r0)) or not np.all(np.isfinite(jac)):
         raise _non_finite(0, as_floats(u))
@@ -595,7 +594,7 @@ def _pooled(residuals_u, u, forward, stop, as_floats, callback):
     losses, history = [0.5 * float(r0 @ r0)], [as_floats(u)]
     point = u0 - pinv @ r0
     points, values, roots = [], [], []
-    converged, est, r_hat, step = False, u0, r0, np.zeros_like(u0)
+    est, r_hat, step = u0, r0, np.zeros_like(u0)
     for k in range(1, stop.max_iter + 1):
         r_k = np.asarray(residuals_u(jnp.asarray(point, dtype), draw=k), np.float64)
         if not np.all(np.isfinite(r_k)):
