@@ -15,6 +15,11 @@ M ``throughput_ratio`` = ensemble throughput / sequential throughput (and
 (per-member rebuild becomes a select that rebuilds every member every step)
 as ``plain_vmap_over_ensemble_time``, against the vmap layout.
 
+``jitted`` times the largest ensemble passed as the argument of a jitted
+function, where its parameters and clocks are traced (``Ensemble.advance``
+compares them at run time; its rolling and twisting terms are on, as for any
+traced parameters), against the eager ``ensemble_s``.
+
 ``--host-devices K`` splits the CPU into K XLA host devices
 (``--xla_force_host_platform_device_count``, set before jax starts) and
 shards each ensemble over them (``Ensemble.shard``), so that the members of
@@ -121,6 +126,19 @@ def main():
         }
         rows.append(row)
         print(row, flush=True)
+    # The largest ensemble passed into a jitted function, as users write it: its
+    # parameters and clocks are traced, so their equality is decided at run time
+    # (and the rolling and twisting terms are on, as for any traced parameters).
+    ens = jd.Ensemble.stack(sims_all[: sizes[-1]])
+    jitted = jd.jit(lambda e: e.advance(steps).state.pos)
+    tj = time_fn(lambda: jitted(ens), repeats=repeats)
+    jitted_row = {
+        "m": sizes[-1],
+        "compile_s": round(tj["compile_s"], 2),
+        "jitted_s": round(tj["median_s"], 4),
+        "jitted_over_ensemble_time": tj["median_s"] / rows[-1]["ensemble_s"],
+    }
+    print(jitted_row, flush=True)
     if not args.no_plain:
         ens = jd.Ensemble.stack(sims_all[: sizes[-1]])
         plain = dataclasses.replace(
@@ -145,6 +163,7 @@ def main():
         "throughput_ratio": rows[-1]["throughput_ratio"],
         "vmap_throughput_ratio": rows[-1]["vmap_throughput_ratio"],
         "plain_vmap_over_ensemble_time": plain_ratio,
+        "jitted": jitted_row,
         "pair_contacts_per_member": float(np.mean(ens_all.state.diagnostics.n_pair_contacts)),
         "capacity": cfg.capacity,
         "pair_capacity": cfg.pair_capacity,

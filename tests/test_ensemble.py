@@ -207,6 +207,45 @@ def test_shared_traced_parameters_pack_the_members_and_match_their_own(x64):
         ens.advance(4, shared=ens.params)
 
 
+def test_traced_parameters_and_clocks_pack_only_when_the_members_agree(x64):
+    """Under ``jax.jit`` the members' parameters and clocks are traced: ``advance``
+    compiles the packed and the vmap step and takes the packed one only when every
+    member has member 0's values. Members with their own clock (on a shaken floor,
+    so the clock moves the wall) or their own ``e_n`` keep them; members that agree
+    give the eager packed result. One compilation serves the three ensembles."""
+    from jaxdem.engine import packing
+
+    a, b = (_shaken_aggregates(s) for s in (1, 4))
+    agree = jd.Ensemble.stack([a, b])
+    own_clock = jd.Ensemble.stack([a, jd.advance(b, 300)])
+    own_e_n = dataclasses.replace(
+        agree, params=jd.set_param(agree.params, "e_n", jnp.array([0.5, 0.2]), batched=True)
+    )
+
+    @jax.jit
+    def step(ens):
+        assert packing.unverified(ens.state, ens.params)
+        assert ens.layout() == ("packed" if jax.default_backend() == "cpu" else "vmap")
+        return ens.advance(400), packing.members_agree(ens.state, ens.params)
+
+    for ens, agreed in ((agree, True), (own_clock, False), (own_e_n, False)):
+        out, flag = step(ens)
+        assert bool(flag) is agreed
+        ref = ens.advance(400, layout="vmap")
+        np.testing.assert_allclose(out.state.pos, ref.state.pos, rtol=0, atol=1e-14)
+        np.testing.assert_array_equal(out.state.step_count, ref.state.step_count)
+        np.testing.assert_array_equal(out.state.time, ref.state.time)
+    assert int(np.min(ref.state.diagnostics.n_wall_contacts)) >= 3  # the floor acts
+    # Member 0's clock for both (what a packed step would use) moves member 1 elsewhere:
+    clocks = {f: jnp.broadcast_to(getattr(own_clock.state, f)[:1], (2,)) for f in packing._SHARED}
+    one_clock = dataclasses.replace(own_clock.state, **clocks)
+    moved = dataclasses.replace(own_clock, state=one_clock).advance(400, layout="vmap")
+    own = own_clock.advance(400, layout="vmap")
+    assert float(np.max(np.abs(moved.state.pos[1] - own.state.pos[1]))) > 1e-9
+    packed = agree.advance(400, layout="packed")
+    np.testing.assert_allclose(step(agree)[0].state.pos, packed.state.pos, rtol=0, atol=1e-14)
+
+
 def test_layout_names_why_an_ensemble_cannot_be_packed():
     sim = _lattice_sim(0, n=8)
     ens = jd.Ensemble.replicate(sim, e_n=[0.3, 0.6])

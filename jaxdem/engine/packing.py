@@ -15,7 +15,11 @@ Packing needs members that differ only in their states: the same parameters,
 the same time, no self-gravity or point masses (which would couple the
 members), no spin-up or tidal frame (defined on the whole system), and the
 ``"cell"`` or ``"brute"`` search without large particles.
-:func:`why_not_packed` names what stands in the way.
+:func:`why_not_packed` names what stands in the way. Under ``jax.jit`` or a
+derivative the parameters and clocks may be traced, and then their equality
+is known only when the step runs: :func:`unverified` lists them and
+:func:`members_agree` is the run-time test, on which the ensemble chooses
+between the packed and the vmap step (``Ensemble.advance``).
 
 The list layouts of :mod:`jaxdem.neighbors.lists` make both directions
 gathers: a member's pair entries are its valid slots in particle order, so
@@ -35,7 +39,7 @@ from ..neighbors.lists import NeighborList, _flatten_pairs, group_of
 from .state import Contacts, State
 from .system import System
 
-__all__ = ["why_not_packed", "packed_system", "pack", "unpack"]
+__all__ = ["why_not_packed", "unverified", "members_agree", "packed_system", "pack", "unpack"]
 
 # Leaves of State that are one value for the whole system, not per particle.
 _SHARED = ("time", "time_lo", "step_count")
@@ -52,31 +56,50 @@ def _per_particle(state: State) -> list[str]:
     ]
 
 
+def _compared(state: State, params) -> list:
+    """The leaves that must agree across members: the parameters and the clocks."""
+    leaves = jax.tree.leaves(params) + [getattr(state, f) for f in _SHARED]
+    return [x for x in leaves if x is not None]
+
+
 def why_not_packed(state: State, params, system: System) -> str | None:
     """Why the ensemble ``(state, params)`` (leading axis M) cannot be packed, or ``None``.
 
-    The parameters and clocks must be concrete (their values are compared);
-    the particles' arrays may be traced (differentiated). ``params=None``:
-    the members will run under one shared parameter set, nothing to compare.
+    Concrete parameters and clocks are compared here; traced ones
+    (:func:`unverified`) are left to :func:`members_agree` at run time. The
+    particles' arrays may be traced (differentiated). ``params=None``: the
+    members will run under one shared parameter set, nothing to compare.
     """
     cfg = system.neighbors
-    compared = jax.tree.leaves(params) + [getattr(state, f) for f in _SHARED]
-    compared = [x for x in compared if x is not None]
-    if any(isinstance(x, jax.core.Tracer) for x in compared):
-        return "the parameters or clocks are traced (packing compares their values)"
     if system.gravity is not None or state.points is not None:
         return "self-gravity and point masses act between members once packed"
     if system.spin_up or system.tidal:
         return "the spin-up and the tidal frame are defined on the whole system"
     if cfg.backend not in ("cell", "brute") or cfg.n_large:
         return f"the {cfg.backend!r} search with {cfg.n_large} large particles does not pack"
-    concrete = [x for x in jax.tree.leaves(state) if not isinstance(x, jax.core.Tracer)]
-    if len({d for x in concrete + compared if hasattr(x, "devices") for d in x.devices()}) > 1:
+    compared = _compared(state, params)
+    concrete = [x for x in jax.tree.leaves(state) + compared if not _traced(x)]
+    if len({d for x in concrete if hasattr(x, "devices") for d in x.devices()}) > 1:
         return "the ensemble is sharded over several devices"
     for x in compared:
-        if not np.all(np.asarray(x) == np.asarray(x)[:1]):
+        if not _traced(x) and not np.all(np.asarray(x) == np.asarray(x)[:1]):
             return "the members' parameters or clocks differ"
     return None
+
+
+def _traced(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+def unverified(state: State, params) -> bool:
+    """Whether some parameter or clock of the members is traced (compared only at run time)."""
+    return any(_traced(x) for x in _compared(state, params))
+
+
+def members_agree(state: State, params) -> jax.Array:
+    """Scalar bool: every member has member 0's parameters and clocks (a NaN never agrees)."""
+    same = [jnp.all(x == x[:1]) for x in _compared(state, params)]
+    return jnp.all(jnp.stack(same)) if same else jnp.asarray(True)
 
 
 def packed_system(system: System, m: int) -> System:

@@ -336,9 +336,9 @@ def repose_case(
 
     def heaps_at(state, value):
         """(members, 2) heaps of the columns ``state`` settled at ``mu_s = value``."""
-        # Fresh columns start at the template's clocks: kept concrete under jit, so
-        # that the members can still be packed (with traced clocks, which packing
-        # must compare, advance falls back to vmap: 3-4x slower here).
+        # Fresh columns start at the template's clocks, kept concrete under jit: the
+        # members are then known to agree and only the packed step is compiled
+        # (traced clocks would compile the vmap step too, for the case they differ).
         clocks = {f: getattr(template.state, f) for f in _CLOCKS}
         ens = dataclasses.replace(template, state=dataclasses.replace(state, **clocks))
         ens = ens.advance(steps, shared=set_param(one, "mu_s", value), throw=False)
