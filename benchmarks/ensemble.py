@@ -15,10 +15,12 @@ M ``throughput_ratio`` = ensemble throughput / sequential throughput (and
 (per-member rebuild becomes a select that rebuilds every member every step)
 as ``plain_vmap_over_ensemble_time``, against the vmap layout.
 
-``jitted`` times the largest ensemble passed as the argument of a jitted
-function, where its parameters and clocks are traced (``Ensemble.advance``
-compares them at run time; its rolling and twisting terms are on, as for any
-traced parameters), against the eager ``ensemble_s``.
+``jitted`` times the largest ensemble inside a jitted function, against the
+eager ``ensemble_s``: with its state the argument (``state_traced``: traced
+clocks, packed and checked as the step runs), and the whole ensemble the
+argument, its parameters traced too (``all_traced``: the vmap layout by
+default; ``all_traced_packed``: ``layout="packed"``, checked the same way;
+both with the rolling and twisting terms on, as for any traced parameters).
 
 ``--host-devices K`` splits the CPU into K XLA host devices
 (``--xla_force_host_platform_device_count``, set before jax starts) and
@@ -126,18 +128,23 @@ def main():
         }
         rows.append(row)
         print(row, flush=True)
-    # The largest ensemble passed into a jitted function, as users write it: its
-    # parameters and clocks are traced, so their equality is decided at run time
-    # (and the rolling and twisting terms are on, as for any traced parameters).
+    # The largest ensemble inside a jitted function, as users write it: with its
+    # state an argument (traced clocks: packed, checked as it runs), and whole
+    # (traced parameters too: vmap by default, packed when asked; the rolling and
+    # twisting terms are on, as for any traced parameters).
     ens = jd.Ensemble.stack(sims_all[: sizes[-1]])
-    jitted = jd.jit(lambda e: e.advance(steps).state.pos)
-    tj = time_fn(lambda: jitted(ens), repeats=repeats)
-    jitted_row = {
-        "m": sizes[-1],
-        "compile_s": round(tj["compile_s"], 2),
-        "jitted_s": round(tj["median_s"], 4),
-        "jitted_over_ensemble_time": tj["median_s"] / rows[-1]["ensemble_s"],
+    variants = {
+        "state_traced": (lambda st: dataclasses.replace(ens, state=st).advance(steps), ens.state),
+        "all_traced": (lambda e: e.advance(steps), ens),
+        "all_traced_packed": (lambda e: e.advance(steps, layout="packed"), ens),
     }
+    jitted_row = {"m": sizes[-1]}
+    for name, (fn, arg) in variants.items():
+        fn = jd.jit(lambda a, fn=fn: fn(a).state.pos)
+        tj = time_fn(lambda fn=fn, arg=arg: fn(arg), repeats=repeats)
+        jitted_row[f"{name}_compile_s"] = round(tj["compile_s"], 2)
+        jitted_row[f"{name}_s"] = round(tj["median_s"], 4)
+        jitted_row[f"{name}_over_ensemble_time"] = tj["median_s"] / rows[-1]["ensemble_s"]
     print(jitted_row, flush=True)
     if not args.no_plain:
         ens = jd.Ensemble.stack(sims_all[: sizes[-1]])

@@ -1,6 +1,7 @@
 """Ensembles: members equal single runs, one rebuild decision, shared reallocation, sharding."""
 
 import dataclasses
+import functools
 import os
 import subprocess
 import sys
@@ -207,43 +208,43 @@ def test_shared_traced_parameters_pack_the_members_and_match_their_own(x64):
         ens.advance(4, shared=ens.params)
 
 
-def test_traced_parameters_and_clocks_pack_only_when_the_members_agree(x64):
-    """Under ``jax.jit`` the members' parameters and clocks are traced: ``advance``
-    compiles the packed and the vmap step and takes the packed one only when every
-    member has member 0's values. Members with their own clock (on a shaken floor,
-    so the clock moves the wall) or their own ``e_n`` keep them; members that agree
-    give the eager packed result. One compilation serves the three ensembles."""
-    from jaxdem.engine import packing
-
+def test_traced_clocks_pack_and_traced_parameters_pack_when_asked_checked_as_they_run(x64):
+    """Under ``jax.jit`` the members' clocks (and, with the whole ensemble an
+    argument, their parameters) are traced. Traced clocks pack, on member 0's, and
+    ``advance`` raises as it runs when they differ (members on a shaken floor, where
+    the clock moves the wall). Traced parameters step with vmap by default (each
+    member keeps its own ``e_n``), and ``layout="packed"`` packs them, checked the
+    same way. Every packed result equals the vmap layout's."""
     a, b = (_shaken_aggregates(s) for s in (1, 4))
     agree = jd.Ensemble.stack([a, b])
-    own_clock = jd.Ensemble.stack([a, jd.advance(b, 300)])
-    own_e_n = dataclasses.replace(
-        agree, params=jd.set_param(agree.params, "e_n", jnp.array([0.5, 0.2]), batched=True)
-    )
+    own_clock = jd.Ensemble.stack([a, jd.advance(b, 300)]).state
+    e_n = jd.set_param(agree.params, "e_n", jnp.array([0.5, 0.2]), batched=True)
+    own_e_n = dataclasses.replace(agree, params=e_n)
+    cpu = jax.default_backend() == "cpu"
 
     @jax.jit
-    def step(ens):
-        assert packing.unverified(ens.state, ens.params)
-        assert ens.layout() == ("packed" if jax.default_backend() == "cpu" else "vmap")
-        return ens.advance(400), packing.members_agree(ens.state, ens.params)
+    def from_state(state):  # the clocks traced, the parameters not
+        ens = dataclasses.replace(agree, state=state)
+        assert ens.layout() == ("packed" if cpu else "vmap")
+        return ens.advance(400).state.pos
 
-    for ens, agreed in ((agree, True), (own_clock, False), (own_e_n, False)):
-        out, flag = step(ens)
-        assert bool(flag) is agreed
-        ref = ens.advance(400, layout="vmap")
-        np.testing.assert_allclose(out.state.pos, ref.state.pos, rtol=0, atol=1e-14)
-        np.testing.assert_array_equal(out.state.step_count, ref.state.step_count)
-        np.testing.assert_array_equal(out.state.time, ref.state.time)
-    assert int(np.min(ref.state.diagnostics.n_wall_contacts)) >= 3  # the floor acts
-    # Member 0's clock for both (what a packed step would use) moves member 1 elsewhere:
-    clocks = {f: jnp.broadcast_to(getattr(own_clock.state, f)[:1], (2,)) for f in packing._SHARED}
-    one_clock = dataclasses.replace(own_clock.state, **clocks)
-    moved = dataclasses.replace(own_clock, state=one_clock).advance(400, layout="vmap")
-    own = own_clock.advance(400, layout="vmap")
-    assert float(np.max(np.abs(moved.state.pos[1] - own.state.pos[1]))) > 1e-9
-    packed = agree.advance(400, layout="packed")
-    np.testing.assert_allclose(step(agree)[0].state.pos, packed.state.pos, rtol=0, atol=1e-14)
+    @functools.partial(jax.jit, static_argnames="layout")
+    def whole(ens, layout=None):  # the parameters traced too
+        assert ens.layout(layout) == (layout or "vmap")
+        return ens.advance(400, layout=layout).state.pos
+
+    ref = agree.advance(400, layout="vmap").state
+    assert int(np.min(ref.diagnostics.n_wall_contacts)) >= 1  # the floor acts
+    np.testing.assert_allclose(from_state(agree.state), ref.pos, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(whole(agree, "packed"), ref.pos, rtol=0, atol=1e-14)
+    own = own_e_n.advance(400, layout="vmap").state.pos
+    assert float(np.max(np.abs(own - ref.pos))) > 1e-6  # e_n acts
+    np.testing.assert_allclose(whole(own_e_n), own, rtol=0, atol=1e-14)
+    if cpu:
+        with pytest.raises(Exception, match="clocks or parameters differ"):
+            jax.block_until_ready(from_state(own_clock))
+        with pytest.raises(Exception, match="clocks or parameters differ"):
+            jax.block_until_ready(whole(own_e_n, "packed"))
 
 
 def test_layout_names_why_an_ensemble_cannot_be_packed():

@@ -20,9 +20,10 @@ as one system whose neighbour search never pairs two members
 (benchmarks/README.md, "Ensembles"), so ``layout=None`` picks it there
 whenever the members can be packed (same parameters and clock, no
 self-gravity), and ``"vmap"`` otherwise and on other backends. Under
-``jax.jit`` the parameters and clocks are traced and can only be compared
-when the step runs: the compiled call then holds both steps and takes the
-packed one when the members agree, the vmap one when they do not.
+``jax.jit`` the clocks and parameters may be traced and can only be compared
+when the step runs: traced clocks are packed on member 0's and checked then
+(an error if they differ); traced parameters are packed only with
+``layout="packed"`` (checked the same way) or ``shared=``.
 """
 
 from __future__ import annotations
@@ -207,11 +208,11 @@ class Ensemble(eqx.Module):
         ``shared``: the one parameter set of ``advance(shared=...)``, which
         the members need not have in common, so their own are not compared.
 
-        Traced parameters or clocks (under ``jax.jit`` or a derivative) are
-        compared when the step runs: ``"packed"`` then means that
-        :meth:`advance` compiles the packed step and the vmap step and runs
-        the packed one only if every member has member 0's values, so the
-        trajectories are right either way.
+        Traced clocks (under ``jax.jit`` or a derivative) do not stop
+        packing: the members are stepped on member 0's clock and
+        :meth:`advance` raises when the step runs if theirs differ. Traced
+        parameters make ``None`` give ``"vmap"`` (members of a sweep differ);
+        ``"packed"`` packs them on member 0's, checked the same way.
         """
         if layout not in (None, "vmap", "packed"):
             raise InputError(f"layout must be None, 'vmap' or 'packed', not {layout!r}.")
@@ -220,7 +221,8 @@ class Ensemble(eqx.Module):
         ):
             return "vmap"
         params = self.params if shared is None else None
-        reason = packing.why_not_packed(self.state, params, self.system)
+        asked = layout == "packed"
+        reason = packing.why_not_packed(self.state, params, self.system, traced_params=asked)
         if reason is not None and layout == "packed":
             raise InputError(f"this ensemble cannot be packed: {reason}; use layout='vmap'.")
         return "vmap" if reason is not None else "packed"
@@ -258,12 +260,9 @@ class Ensemble(eqx.Module):
             params = jax.tree.map(lambda x: jnp.broadcast_to(x, (m,) + jnp.shape(x)), shared)
         system = resolved(self.system, params if shared is None else shared)
         if self.layout(layout, shared=shared) == "packed":
-            own = None if shared is not None else params
-            if packing.unverified(self.state, own):
-                state = _packed_if_agreed(self.state, params, own, system, n_steps, seg, throw)
-            else:
-                first = shared if shared is not None else jax.tree.map(lambda x: x[0], params)
-                state = _packed_evolve(self.state, first, system, n_steps, seg, throw)
+            state = packing.require_agreement(self.state, None if shared is not None else params)
+            first = shared if shared is not None else jax.tree.map(lambda x: x[0], params)
+            state = _packed_evolve(state, first, system, n_steps, seg, throw)
         else:
             state = _ensemble_evolve(self.state, params, system, n_steps, seg, throw)
         return dataclasses.replace(self, state=state)
@@ -345,24 +344,6 @@ def _packed_evolve(state, params, system, n_steps, segment, throw=True):
     packed = _evolve(packed, params, one, n_steps, every=every, segment=segment)[0]
     state = packing.unpack(packed, state)
     return jax.vmap(checked)(state) if throw else state
-
-
-@jit(static_argnums=(3, 4, 5, 6))
-def _packed_if_agreed(state, params, own, system, n_steps, segment, throw=True):
-    """The packed step if the members' traced clocks and ``own`` parameters agree, else vmap.
-
-    ``params``: the members' parameters (leading axis M) that the vmap step
-    runs under; ``own``: those to compare (``None`` under ``shared=``, when
-    ``params`` is that one set broadcast). Both branches are compiled and
-    ``lax.cond`` runs one, so the check costs one comparison per leaf.
-    """
-    first = jax.tree.map(lambda x: x[0], params)
-    return jax.lax.cond(
-        packing.members_agree(state, own),
-        lambda s: _packed_evolve(s, first, system, n_steps, segment, throw),
-        lambda s: _ensemble_evolve(s, params, system, n_steps, segment, throw),
-        state,
-    )
 
 
 # -- parameter paths ----------------------------------------------------------

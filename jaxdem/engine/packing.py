@@ -16,10 +16,11 @@ the same time, no self-gravity or point masses (which would couple the
 members), no spin-up or tidal frame (defined on the whole system), and the
 ``"cell"`` or ``"brute"`` search without large particles.
 :func:`why_not_packed` names what stands in the way. Under ``jax.jit`` or a
-derivative the parameters and clocks may be traced, and then their equality
-is known only when the step runs: :func:`unverified` lists them and
-:func:`members_agree` is the run-time test, on which the ensemble chooses
-between the packed and the vmap step (``Ensemble.advance``).
+derivative the clocks and parameters may be traced, and then their equality
+is known only when the step runs: traced clocks (which agree in any
+ensemble advanced together) and, on request, traced parameters are packed
+on member 0's values and checked at run time (:func:`require_agreement`),
+so a member is never run under another's clock or parameters.
 
 The list layouts of :mod:`jaxdem.neighbors.lists` make both directions
 gathers: a member's pair entries are its valid slots in particle order, so
@@ -31,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -39,7 +41,7 @@ from ..neighbors.lists import NeighborList, _flatten_pairs, group_of
 from .state import Contacts, State
 from .system import System
 
-__all__ = ["why_not_packed", "unverified", "members_agree", "packed_system", "pack", "unpack"]
+__all__ = ["why_not_packed", "require_agreement", "packed_system", "pack", "unpack"]
 
 # Leaves of State that are one value for the whole system, not per particle.
 _SHARED = ("time", "time_lo", "step_count")
@@ -62,13 +64,14 @@ def _compared(state: State, params) -> list:
     return [x for x in leaves if x is not None]
 
 
-def why_not_packed(state: State, params, system: System) -> str | None:
+def why_not_packed(state: State, params, system: System, *, traced_params=False) -> str | None:
     """Why the ensemble ``(state, params)`` (leading axis M) cannot be packed, or ``None``.
 
-    Concrete parameters and clocks are compared here; traced ones
-    (:func:`unverified`) are left to :func:`members_agree` at run time. The
-    particles' arrays may be traced (differentiated). ``params=None``: the
-    members will run under one shared parameter set, nothing to compare.
+    Concrete parameters and clocks are compared here; traced clocks are left
+    to :func:`require_agreement` at run time, and so are traced parameters if
+    ``traced_params`` (``layout="packed"`` asked for), else they are a reason.
+    The particles' arrays may be traced (differentiated). ``params=None``:
+    the members will run under one shared parameter set, nothing to compare.
     """
     cfg = system.neighbors
     if system.gravity is not None or state.points is not None:
@@ -77,6 +80,11 @@ def why_not_packed(state: State, params, system: System) -> str | None:
         return "the spin-up and the tidal frame are defined on the whole system"
     if cfg.backend not in ("cell", "brute") or cfg.n_large:
         return f"the {cfg.backend!r} search with {cfg.n_large} large particles does not pack"
+    if not traced_params and any(_traced(x) for x in jax.tree.leaves(params)):
+        return (
+            "the members' parameters are traced, so they cannot be compared before the run "
+            "(pass shared=params, or layout='packed' to have them checked as the step runs)"
+        )
     compared = _compared(state, params)
     concrete = [x for x in jax.tree.leaves(state) + compared if not _traced(x)]
     if len({d for x in concrete if hasattr(x, "devices") for d in x.devices()}) > 1:
@@ -87,19 +95,34 @@ def why_not_packed(state: State, params, system: System) -> str | None:
     return None
 
 
+def _compared(state: State, params) -> list:
+    """The leaves that must agree across members: the parameters and the clocks."""
+    leaves = jax.tree.leaves(params) + [getattr(state, f) for f in _SHARED]
+    return [x for x in leaves if x is not None]
+
+
 def _traced(x) -> bool:
     return isinstance(x, jax.core.Tracer)
 
 
-def unverified(state: State, params) -> bool:
-    """Whether some parameter or clock of the members is traced (compared only at run time)."""
-    return any(_traced(x) for x in _compared(state, params))
+DIFFER_MESSAGE = (
+    "Ensemble.advance: the members' clocks or parameters differ, so they cannot be stepped "
+    "packed on member 0's; pass layout='vmap' (or advance the members to a common time)."
+)
 
 
-def members_agree(state: State, params) -> jax.Array:
-    """Scalar bool: every member has member 0's parameters and clocks (a NaN never agrees)."""
-    same = [jnp.all(x == x[:1]) for x in _compared(state, params)]
-    return jnp.all(jnp.stack(same)) if same else jnp.asarray(True)
+def require_agreement(state: State, params) -> State:
+    """``state``, raising at run time unless every member has member 0's clocks and ``params``.
+
+    Only the traced leaves are checked (concrete ones were compared by
+    :func:`why_not_packed`); ``equinox.error_if``, so under ``jit`` and
+    derivatives too, whatever ``throw`` says: no result is right otherwise.
+    """
+    traced = [x for x in _compared(state, params) if _traced(x)]
+    if not traced:
+        return state
+    agree = jnp.all(jnp.stack([jnp.all(x == x[:1]) for x in traced]))  # a NaN never agrees
+    return eqx.error_if(state, ~agree, DIFFER_MESSAGE)
 
 
 def packed_system(system: System, m: int) -> System:

@@ -27,7 +27,6 @@ from .. import shapes as _shapes
 from .._errors import InputError
 from ..engine.compiler import jit
 from ..engine.ensemble import _CAPACITIES, Ensemble, set_param
-from ..engine.packing import _SHARED as _CLOCKS
 from ..engine.runner import trajectory
 from ..engine.simulation import Simulation
 from ..neighbors.lists import NeighborSearch
@@ -336,11 +335,7 @@ def repose_case(
 
     def heaps_at(state, value):
         """(members, 2) heaps of the columns ``state`` settled at ``mu_s = value``."""
-        # Fresh columns start at the template's clocks, kept concrete under jit: the
-        # members are then known to agree and only the packed step is compiled
-        # (traced clocks would compile the vmap step too, for the case they differ).
-        clocks = {f: getattr(template.state, f) for f in _CLOCKS}
-        ens = dataclasses.replace(template, state=dataclasses.replace(state, **clocks))
+        ens = dataclasses.replace(template, state=state)  # traced clocks pack (checked)
         ens = ens.advance(steps, shared=set_param(one, "mu_s", value), throw=False)
         heaps = jax.vmap(_heap)(ens.state)
         # A list that overflowed dropped contacts: poison the result rather than fit it.
