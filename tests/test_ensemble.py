@@ -240,11 +240,11 @@ def test_traced_clocks_pack_and_traced_parameters_pack_when_asked_checked_as_the
     own = own_e_n.advance(400, layout="vmap").state.pos
     assert float(np.max(np.abs(own - ref.pos))) > 1e-6  # e_n acts
     np.testing.assert_allclose(whole(own_e_n), own, rtol=0, atol=1e-14)
-    if cpu:
+    with pytest.raises(Exception, match="clocks or parameters differ"):
+        jax.block_until_ready(whole(own_e_n, "packed"))
+    if cpu:  # elsewhere the default layout is vmap, which runs each member on its clock
         with pytest.raises(Exception, match="clocks or parameters differ"):
             jax.block_until_ready(from_state(own_clock))
-        with pytest.raises(Exception, match="clocks or parameters differ"):
-            jax.block_until_ready(whole(own_e_n, "packed"))
 
 
 def test_layout_names_why_an_ensemble_cannot_be_packed():

@@ -223,7 +223,7 @@ class Ensemble(eqx.Module):
         params = self.params if shared is None else None
         asked = layout == "packed"
         reason = packing.why_not_packed(self.state, params, self.system, traced_params=asked)
-        if reason is not None and layout == "packed":
+        if reason is not None and asked:
             raise InputError(f"this ensemble cannot be packed: {reason}; use layout='vmap'.")
         return "vmap" if reason is not None else "packed"
 

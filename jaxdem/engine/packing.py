@@ -95,12 +95,6 @@ def why_not_packed(state: State, params, system: System, *, traced_params=False)
     return None
 
 
-def _compared(state: State, params) -> list:
-    """The leaves that must agree across members: the parameters and the clocks."""
-    leaves = jax.tree.leaves(params) + [getattr(state, f) for f in _SHARED]
-    return [x for x in leaves if x is not None]
-
-
 def _traced(x) -> bool:
     return isinstance(x, jax.core.Tracer)
 
