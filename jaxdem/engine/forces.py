@@ -22,6 +22,7 @@ or of the centre distance: float32 resolves overlaps of 1e-10 m between
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -42,11 +43,12 @@ from ..physics.contact import ContactGeometry, ContactHistory, ContactModel, con
 from ..physics.material import Material
 from ..physics.vec import V3
 from ..physics.walls import Walls
+from . import pair_kernel as _kernel
 from .state import Contacts, Diagnostics, State
 from .system import Params, System
 
 __all__ = [
-    "Particles", "pair_forces", "wall_forces", "contact_forces", "accelerations",
+    "Particles", "pair_forces", "pair_forces_law", "wall_forces", "contact_forces", "accelerations",
     "body_forces", "gravity_field", "external_acceleration", "inline_field",
 ]  # fmt: skip
 
@@ -153,6 +155,28 @@ def pair_forces(
     hist: ContactHistory,
 ):
     """Per-particle contact force and torque from the pair list ``nbrs.lo``, ``nbrs.hi``.
+
+    :func:`pair_forces_law`, evaluated by the compiled CPU kernel of
+    ``engine/pair_kernel.py`` where that applies (built, on the CPU, scalar
+    parameters) and by the JAX law itself elsewhere; derivatives are always the
+    JAX law's.
+    """
+    if _kernel.usable(mat, particles):
+        law = functools.partial(pair_forces_law, model, cfg)
+        return _kernel.pair_forces(law, model, cfg, mat, dt, particles, nbrs, hist)
+    return pair_forces_law(model, cfg, mat, dt, particles, nbrs, hist)
+
+
+def pair_forces_law(
+    model: ContactModel,
+    cfg: NeighborConfig,
+    mat: Material,
+    dt,
+    particles: Particles,
+    nbrs: NeighborList,
+    hist: ContactHistory,
+):
+    """The pair forces of :func:`pair_forces` as JAX arrays: the reference law.
 
     The displacement of a pair is the float pair ``two_sum(pos_hi, -pos_lo)``
     plus the low parts (minimum image when periodic), and the overlap is

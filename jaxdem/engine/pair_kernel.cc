@@ -1,0 +1,572 @@
+// The pair contact forces of jaxdem/engine/forces.py (``pair_forces``) as one
+// loop over the pair list, registered with XLA through its FFI (jax.ffi).
+//
+// The same arithmetic as the JAX law (jaxdem/physics/contact.py, the pair
+// geometry of jaxdem/engine/forces.py and the float pairs of
+// jaxdem/physics/floatpair.py), evaluated per pair and accumulated into the
+// per-particle force and torque as it goes: XLA's CPU backend, given the law as
+// elementwise arrays, materialises each stage of it and scatters the results,
+// where one pass over the pairs keeps everything in registers. The JAX law stays
+// the reference (tests/test_pair_kernel.py compares the two to round-off), the
+// law on other devices and the one that is differentiated (custom_jvp in
+// jaxdem/engine/pair_kernel.py).
+//
+// Build flags matter: the float-pair sums are error-free transformations
+// (Knuth; Dekker 1971) only without contraction into fused multiply-adds and
+// without reassociation, so this file is compiled with -ffp-contract=off and
+// never with -ffast-math (setup.py).
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <memory>
+#include <thread>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+// The law is written once, on ``S``: a GCC vector of kLanes elements of type
+// ``E`` (float or double), so that every operation is one SIMD instruction
+// (or a few, where the target's vectors are shorter). Comparisons give lane
+// masks and ``mask ? a : b`` selects per lane: the law has no branch, as in
+// its JAX form, where both sides of every ``where`` are computed.
+constexpr int kLanes = 8;
+constexpr int kBlock = 64;  // pairs gathered, evaluated, then accumulated together
+constexpr int64_t kThreadedPairs = 4096;  // fewer listed pairs: one thread
+
+template <typename E>
+struct Lanes {
+  typedef E type __attribute__((vector_size(kLanes * sizeof(E))));
+};
+
+template <typename S>
+struct V {
+  S x, y, z;
+};
+
+template <typename S>
+inline V<S> operator+(V<S> a, V<S> b) { return {a.x + b.x, a.y + b.y, a.z + b.z}; }
+template <typename S>
+inline V<S> operator-(V<S> a, V<S> b) { return {a.x - b.x, a.y - b.y, a.z - b.z}; }
+template <typename S>
+inline V<S> operator*(V<S> a, S s) { return {a.x * s, a.y * s, a.z * s}; }
+template <typename S>
+inline S dot(V<S> a, V<S> b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+template <typename S>
+inline V<S> cross(V<S> a, V<S> b) {
+  return {a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x};
+}
+template <typename M, typename S>
+inline V<S> pick(M c, V<S> a, V<S> b) {
+  return {c ? a.x : b.x, c ? a.y : b.y, c ? a.z : b.z};
+}
+template <typename S>
+inline S splat(double v) {
+  return S{} + static_cast<decltype(S{}[0] + 0)>(v);
+}
+template <typename S>
+inline S vsqrt(S a) {  // lane by lane; the compiler emits the vector square root
+  S r;
+  for (int i = 0; i < kLanes; ++i) r[i] = std::sqrt(a[i]);
+  return r;
+}
+template <typename S>
+inline S vabs(S a) { return a < 0 ? -a : a; }
+template <typename S>
+inline S vmax(S a, S b) { return a < b ? b : a; }  // std::max: a NaN ``a`` is kept
+template <typename S>
+inline S vmin(S a, S b) { return b < a ? b : a; }
+template <typename S>
+inline S sign(S x) { return x > 0 ? splat<S>(1) : (x < 0 ? splat<S>(-1) : x); }
+template <typename S>
+inline S safe_sqrt(S x) { return vsqrt(x > 0 ? x : S{}); }  // vec.safe_sqrt's value
+template <typename S>
+inline S safe_norm(V<S> a) { return safe_sqrt(dot(a, a)); }
+template <typename S>
+inline S safe_div(S num, S den) {  // vec.safe_div: 0 where den == 0
+  const auto nonzero = den != 0;
+  return nonzero ? num / (nonzero ? den : splat<S>(1)) : S{};
+}
+template <typename S>
+inline V<S> tangent(V<S> v, V<S> n) { return v - n * dot(v, n); }
+
+// A value and its rounding error.
+template <typename S>
+struct Pair {
+  S hi, lo;
+};
+
+// floatpair.two_sum
+template <typename S>
+inline Pair<S> two_sum(S a, S b) {
+  const S s = a + b;
+  const S bv = s - a;
+  return {s, (a - (s - bv)) + (b - bv)};
+}
+
+// floatpair.two_square (Dekker's split)
+template <typename E, typename S>
+inline Pair<S> two_square(S a) {
+  constexpr int digits = std::numeric_limits<E>::digits;
+  const S factor = splat<S>(double((1ll << ((digits + 1) / 2)) + 1));
+  const S p = a * a;
+  const S c = factor * a;
+  const S hi = c - (c - a);
+  const S lo = a - hi;
+  return {p, ((hi * hi - p) + 2 * hi * lo) + lo * lo};
+}
+
+// Round half to even (as jnp.round) by the classic shift: adding and removing
+// 1.5 * 2^(digits - 1) rounds to an integer in the default rounding mode.
+// Values that large are integers already.
+template <typename E, typename S>
+inline S round_even(S v) {
+  const E shift = E(1.5) * E(1ll << (std::numeric_limits<E>::digits - 1));
+  const S r = (v + shift) - shift;
+  return vabs(v) < E(0.25) * shift ? r : v;
+}
+
+// contact._carry: the history vector carried into the current tangent plane
+template <typename S>
+inline V<S> carry(V<S> vec, V<S> n, S angle) {
+  const V<S> projected = tangent(vec, n);
+  const V<S> turned = projected + cross(n, projected) * angle;
+  return turned * safe_div(safe_norm(vec), safe_norm(turned));
+}
+
+// contact._slider, a spring-dashpot-slider capped at ``cap``: its value for the
+// trial ``stiffness * state + damping`` and its state, rescaled where the cap
+// holds (Cundall-Strack truncation).
+template <typename S>
+inline V<S> slide(V<S>& state, S stiffness, V<S> damping, S cap) {
+  const V<S> trial = state * stiffness + damping;
+  const S size = safe_norm(trial);
+  const auto over = (size > cap) | (cap <= 0);
+  const V<S> value = pick(over, trial * safe_div(cap, size), trial);
+  state = pick(over, (value - damping) * safe_div(splat<S>(1), stiffness), state);
+  return value;
+}
+
+template <typename E>
+inline E damping_factor(E e) {
+  const E log_e = std::log(e);
+  return E(-2) * log_e / std::sqrt(E(M_PI * M_PI) + log_e * log_e);
+}
+
+struct Options {
+  int32_t friction;  // 0 Cundall-Strack, 1 pkdgrav reset
+  int32_t onset;     // 0 resolved, 1 step
+  bool rolling, twisting, clip_attractive;
+  int64_t groups;
+  bool periodic;
+  double box[3];
+};
+
+// What the law reads of a block of pairs, gathered from the particle arrays,
+// and what it gives (forces, the torques on both ends, the tally, the history).
+template <typename E>
+struct Block {
+  alignas(64) E pa[3][kBlock], pb[3][kBlock], la[3][kBlock], lb[3][kBlock], va[3][kBlock],
+      vb[3][kBlock], wa[3][kBlock], wb[3][kBlock];
+  alignas(64) E ra[kBlock], rb[kBlock], rla[kBlock], rlb[kBlock], ma[kBlock], mb[kBlock];
+  alignas(64) E reach[kBlock];  // inf for a listed pair, 0 for an empty entry (both ends N)
+  alignas(64) E hist[7][kBlock];  // slip, roll, twist: carried in, then out
+  alignas(64) E f[3][kBlock], t_lo[3][kBlock], t_hi[3][kBlock], ratio[kBlock], touch[kBlock];
+};
+
+template <typename S, typename E>
+inline S load(const E* p) {
+  S v;
+  std::memcpy(&v, p, sizeof(S));
+  return v;
+}
+template <typename S, typename E>
+inline void store(E* p, S v) {
+  std::memcpy(p, &v, sizeof(S));
+}
+
+// The law for the kBlock pairs of a block, kLanes at a time.
+template <typename E, bool kRolling, bool kTwisting, bool kCundall>
+void evaluate(const Options& o, const E* par, Block<E>& b) {
+  using S = typename Lanes<E>::type;
+  const E k_n = par[0], e_n = par[1], k_t = par[2], e_t = par[3], mu_s = par[4],
+          mu_r = par[5], mu_t = par[6], beta = par[7], dt = par[8];
+  const E fac_n = damping_factor(e_n);
+  const E fac_t = damping_factor(e_t) * std::sqrt(k_t / k_n);
+  const E inv_dt = E(1) / dt;
+  // The options as numbers, so that nothing branches on them per pair:
+  // minimum image with ``over = inf`` and ``L = 0`` returns the separation itself;
+  const E inf = std::numeric_limits<E>::infinity();
+  E over[3], box[3];
+  for (int c = 0; c < 3; ++c) {
+    over[c] = o.periodic ? E(o.box[c]) : inf;
+    box[c] = o.periodic ? E(o.box[c]) : E(0);
+  }
+  const E dt_zone = o.onset == 0 ? dt : E(0);  // the plain law has no onset zone
+  const E floor = o.clip_attractive ? E(0) : -inf;  // the clip of the normal force
+  auto vec = [](const E (*a)[kBlock], int j) {
+    return V<S>{load<S>(&a[0][j]), load<S>(&a[1][j]), load<S>(&a[2][j])};
+  };
+  for (int j = 0; j < kBlock; j += kLanes) {
+    // pair geometry (forces.pair_forces_law)
+    const V<S> pa = vec(b.pa, j), pb = vec(b.pb, j);
+    const Pair<S> dx = two_sum(pb.x, -pa.x), dy = two_sum(pb.y, -pa.y),
+                  dz = two_sum(pb.z, -pa.z);
+    // neighbors.minimum_image: c - L round(c / L)
+    const V<S> rho_hi{dx.hi - box[0] * round_even<E>(dx.hi / over[0]),
+                      dy.hi - box[1] * round_even<E>(dy.hi / over[1]),
+                      dz.hi - box[2] * round_even<E>(dz.hi / over[2])};
+    const V<S> rho_lo = V<S>{dx.lo, dy.lo, dz.lo} + (vec(b.lb, j) - vec(b.la, j));
+    const S s_lo = load<S>(&b.ra[j]), s_hi = load<S>(&b.rb[j]);
+    const Pair<S> ss = two_sum(s_lo, s_hi);
+    const S s_sum = ss.hi, s_sum_lo = ss.lo + (load<S>(&b.rla[j]) + load<S>(&b.rlb[j]));
+    const V<S> w_lo = vec(b.wa, j), w_hi = vec(b.wb, j);
+    const V<S> dv = vec(b.vb, j) - vec(b.va, j);
+    // floatpair.gap
+    const Pair<S> px = two_square<E>(rho_hi.x), py = two_square<E>(rho_hi.y),
+                  pz = two_square<E>(rho_hi.z);
+    const Pair<S> dxy = two_sum(px.hi, py.hi);
+    const Pair<S> dxyz = two_sum(dxy.hi, pz.hi);
+    const S d2 = dxyz.hi;
+    const S cr = rho_hi.x * rho_lo.x + rho_hi.y * rho_lo.y + rho_hi.z * rho_lo.z;
+    const S d2_lo = (dxy.lo + dxyz.lo) + (px.lo + py.lo + pz.lo) + 2 * cr;
+    const Pair<S> sq = two_square<E>(s_sum);
+    const S s2 = sq.hi, s2_lo = sq.lo + 2 * s_sum * s_sum_lo;
+    const S d = safe_sqrt(d2 + d2_lo);
+    const S gap = ((s2 - d2) + (s2_lo - d2_lo)) / (s_sum + d);
+    const V<S> n_hat = (rho_hi + rho_lo) * safe_div(splat<S>(1), d);
+    const S x = vmin(gap, load<S>(&b.reach[j]));  // 0 for empty entries (gap = s > 0)
+    const S l_lo = safe_div(s_lo * s_lo - s_hi * s_hi + d * d, 2 * d);
+    const S l_hi = d - l_lo;
+    const V<S> u = dv + cross(n_hat, w_hi) * l_hi + cross(n_hat, w_lo) * l_lo;
+    const V<S> w_rel = w_hi - w_lo;
+    const V<S> w_mean = (w_lo + w_hi) * splat<S>(0.5);
+    const S r_eff = s_lo * s_hi / (s_lo + s_hi);
+    const S ma = load<S>(&b.ma[j]), mb = load<S>(&b.mb[j]);
+    const S m_red = ma * mb / (ma + mb);
+
+    // contact.contact_law
+    const auto in_contact = x > 0;
+    const S u_dot_n = dot(u, n_hat);
+    const V<S> u_t = u - n_hat * u_dot_n;
+    const S sqrt_km = vsqrt(k_n * m_red);
+    const S c_n = fac_n * sqrt_km;
+    // onset "resolved": the dashpot weighted by the part of the step in contact
+    const auto zone = 2 * vabs(x) < vabs(u_dot_n) * dt_zone;
+    const S partial = c_n * (E(0.5) * u_dot_n + sign(u_dot_n) * x * inv_dt);
+    const S damping = zone ? partial : (in_contact ? c_n * u_dot_n : S{});
+    const auto touching = in_contact | zone;  // where the law acts
+    const S f_n_mag = vmax(k_n * vmax(x, S{}) - damping, splat<S>(floor));
+    const S spin_angle = dt * dot(w_mean, n_hat);
+    V<S> slip = tangent(carry(vec(b.hist, j), n_hat, spin_angle) + u_t * splat<S>(dt), n_hat);
+    const S c_t = fac_t * sqrt_km;
+    const V<S> f_n = n_hat * (-f_n_mag);
+    const S f_n_abs = vabs(f_n_mag);
+    const S cap = mu_s * f_n_abs;
+    V<S> f_t;
+    if (kCundall) {
+      f_t = slide(slip, splat<S>(k_t), u_t * c_t, cap);
+    } else {  // pkdgrav's reset rule
+      const V<S> trial = slip * splat<S>(k_t) + u_t * c_t;
+      const auto over_cap = (safe_norm(trial) > cap) | (cap <= 0);
+      const S u_t_abs = safe_norm(u_t);
+      const V<S> sliding = u_t * safe_div(vmin(cap, c_t * u_t_abs), u_t_abs);
+      f_t = pick(over_cap, sliding, trial);
+      slip = pick(over_cap, slip * S{}, slip);
+    }
+    V<S> moment = f_t * S{};
+    V<S> roll{load<S>(&b.hist[3][j]), load<S>(&b.hist[4][j]), load<S>(&b.hist[5][j])};
+    S twist = load<S>(&b.hist[6][j]);
+    const S br = beta * r_eff;
+    if (kRolling) {
+      const S arm_coef = safe_div(l_lo - l_hi, 2 * l_lo * l_hi);
+      const V<S> v_r = tangent(w_rel, n_hat) + cross(n_hat, u_t) * arm_coef;
+      roll = tangent(carry(roll, n_hat, spin_angle) + v_r * splat<S>(dt), n_hat);
+      const S k_r = k_n * br * br;
+      const S c_r = c_n * br * br;
+      moment = moment + slide(roll, k_r, v_r * c_r, mu_r * br * f_n_abs);
+    }
+    if (kTwisting) {
+      const S w_tw = dot(w_rel, n_hat);
+      twist = twist + w_tw * dt;
+      const S k_q = 2 * k_t * br * br;
+      const S c_q = 2 * c_t * br * br;
+      const S trial = k_q * twist + c_q * w_tw;
+      const S cap_q = mu_t * br * mu_s * f_n_abs;
+      const S m_q = vmin(vmax(trial, -cap_q), cap_q);
+      twist = vabs(trial) > cap_q ? safe_div(m_q - c_q * w_tw, k_q) : twist;
+      moment = moment + n_hat * m_q;
+    }
+    const V<S> zero = f_t * S{};
+    const V<S> force = pick(touching, f_n + f_t, zero);
+    f_t = pick(touching, f_t, zero);
+    moment = pick(touching, moment, zero);
+    slip = pick(touching, slip, zero);
+    roll = pick(touching, roll, zero);
+    twist = touching ? twist : S{};
+    const V<S> lever = cross(n_hat, f_t);
+    const V<S> t_lo = lever * l_lo + moment, t_hi = lever * l_hi - moment;
+    const V<S> outs[] = {force, t_lo, t_hi, slip, roll};
+    E(*const rows[])[kBlock] = {b.f, b.t_lo, b.t_hi, b.hist, b.hist + 3};
+    for (int k = 0; k < 5; ++k) {
+      store(&rows[k][0][j], outs[k].x);
+      store(&rows[k][1][j], outs[k].y);
+      store(&rows[k][2][j], outs[k].z);
+    }
+    store(&b.hist[6][j], twist);
+    // forces._tally: pairs with x > 0, and their overlap / smaller radius
+    store(&b.touch[j], in_contact ? splat<S>(1) : S{});
+    store(&b.ratio[j], x / vmin(s_lo, s_hi));
+  }
+}
+
+// The operands of one call: particle columns, the pair list, the history.
+template <typename E>
+struct Inputs {
+  int64_t n;
+  const E *pos, *pos_lo, *vel, *spin, *radius, *radius_lo, *mass, *par;
+  const int32_t *lo_id, *hi_id;
+  const E* hist[7];
+  E* out_hist[7];
+};
+
+// Entries [q_begin, q_end) of the pair list: the law, the history written out,
+// forces and torques added into ``ft`` (six columns of n), the tally into
+// ``count`` and ``worst`` (one per group).
+template <typename E, bool kRolling, bool kTwisting, bool kCundall>
+void pairs(const Options& o, const Inputs<E>& in, int64_t q_begin, int64_t q_end,
+           E* const* ft, int32_t* count, E* worst) {
+  const int64_t n = in.n, groups = o.groups, block = n / groups;
+  const E *pos = in.pos, *pos_lo = in.pos_lo, *vel = in.vel, *spin = in.spin,
+          *radius = in.radius, *radius_lo = in.radius_lo, *mass = in.mass, *par = in.par;
+  const int32_t *lo_id = in.lo_id, *hi_id = in.hi_id;
+  const E* const* hist = in.hist;
+  E* const* out_hist = in.out_hist;
+  static thread_local Block<E> b;
+  E* const f[3] = {ft[0], ft[1], ft[2]};
+  E* const t[3] = {ft[3], ft[4], ft[5]};
+  for (int64_t q0 = q_begin; q0 < q_end; q0 += kBlock) {
+    const int m = static_cast<int>(std::min<int64_t>(kBlock, q_end - q0));
+    int listed = 0;  // a block of empty entries (the lists' unused tail) gives zeros
+    for (int j = 0; j < m; ++j) listed |= (lo_id[q0 + j] < n) | (hi_id[q0 + j] < n);
+    if (!listed) {
+      for (int k = 0; k < 7; ++k) std::memset(out_hist[k] + q0, 0, sizeof(E) * m);
+      continue;
+    }
+    for (int j = 0; j < kBlock; ++j) {  // past the end: empty entries
+      const int64_t lo = j < m ? lo_id[q0 + j] : n, hi = j < m ? hi_id[q0 + j] : n;
+      const int64_t pa = std::min(lo, n - 1), pb = std::min(hi, n - 1);
+      b.reach[j] = hi < n ? std::numeric_limits<E>::infinity() : E(0);
+      for (int c = 0; c < 3; ++c) {
+        b.pa[c][j] = pos[3 * pa + c];
+        b.pb[c][j] = pos[3 * pb + c];
+        b.la[c][j] = pos_lo[3 * pa + c];
+        b.lb[c][j] = pos_lo[3 * pb + c];
+        b.va[c][j] = vel[3 * pa + c];
+        b.vb[c][j] = vel[3 * pb + c];
+        b.wa[c][j] = spin[3 * pa + c];
+        b.wb[c][j] = spin[3 * pb + c];
+      }
+      b.ra[j] = radius[pa];
+      b.rb[j] = radius[pb];
+      b.rla[j] = radius_lo[pa];
+      b.rlb[j] = radius_lo[pb];
+      b.ma[j] = mass[pa];
+      b.mb[j] = mass[pb];
+    }
+    for (int k = 0; k < 7; ++k) {
+      std::memcpy(b.hist[k], hist[k] + q0, sizeof(E) * m);
+      std::memset(b.hist[k] + m, 0, sizeof(E) * (kBlock - m));
+    }
+    evaluate<E, kRolling, kTwisting, kCundall>(o, par, b);
+    for (int k = 0; k < 7; ++k) std::memcpy(out_hist[k] + q0, b.hist[k], sizeof(E) * m);
+    // segment sums over the pair ends (out-of-range ends dropped), and the tally;
+    // the lists run lo by lo, so lo's sums are kept in registers along a run
+    int64_t run = -1;
+    E fl[3] = {0, 0, 0}, tl[3] = {0, 0, 0};
+    for (int j = 0; j < m; ++j) {
+      const int64_t lo = lo_id[q0 + j], hi = hi_id[q0 + j];
+      if (lo != run) {
+        if (run >= 0 && run < n) {
+          for (int c = 0; c < 3; ++c) {
+            f[c][run] += fl[c];
+            t[c][run] += tl[c];
+          }
+        }
+        run = lo;
+        for (int c = 0; c < 3; ++c) fl[c] = tl[c] = 0;
+      }
+      for (int c = 0; c < 3; ++c) {
+        fl[c] += b.f[c][j];
+        tl[c] += b.t_lo[c][j];
+      }
+      if (hi < n) {
+        for (int c = 0; c < 3; ++c) {
+          f[c][hi] -= b.f[c][j];
+          t[c][hi] += b.t_hi[c][j];
+        }
+      }
+      if (b.touch[j] > 0) {
+        const int64_t k = groups == 1 ? 0 : std::min(lo, n - 1) / block;
+        count[k] += 1;
+        const E r = b.ratio[j];
+        // a NaN ratio wins and stays (forces._tally propagates it)
+        worst[k] = (worst[k] != worst[k]) ? worst[k] : ((r != r || r > worst[k]) ? r : worst[k]);
+      }
+    }
+    if (run >= 0 && run < n) {
+      for (int c = 0; c < 3; ++c) {
+        f[c][run] += fl[c];
+        t[c][run] += tl[c];
+      }
+    }
+  }
+}
+
+template <typename T>
+inline T* data(ffi::AnyBuffer b) {
+  return reinterpret_cast<T*>(b.untyped_data());
+}
+
+// The second half of the list, evaluated by one of XLA's intra-op threads into
+// its own sums, or by the calling thread when none picked it up in time.
+template <typename E>
+struct Half {
+  std::vector<E> ft;  // six columns of n
+  std::vector<int32_t> count;
+  std::vector<E> worst;
+  std::atomic<int> state{0};  // 0 waiting, 1 taken by a worker, 2 taken back, 3 done
+};
+
+template <typename E>
+ffi::Error Run(const Options& o, ffi::ThreadPool pool, ffi::RemainingArgs args,
+               ffi::RemainingRets rets) {
+  auto in = [&](size_t i) { return args.get<ffi::AnyBuffer>(i).value(); };
+  auto out = [&](size_t i) { return rets.get<ffi::AnyBuffer>(i).value(); };
+  Inputs<E> x;
+  x.n = in(0).dimensions()[0];
+  x.pos = data<E>(in(0));
+  x.pos_lo = data<E>(in(1));
+  x.vel = data<E>(in(2));
+  x.spin = data<E>(in(3));
+  x.radius = data<E>(in(4));
+  x.radius_lo = data<E>(in(5));
+  x.mass = data<E>(in(6));
+  x.lo_id = data<int32_t>(in(7));
+  x.hi_id = data<int32_t>(in(8));
+  for (int k = 0; k < 7; ++k) x.hist[k] = data<E>(in(9 + k));
+  x.par = data<E>(in(16));
+  for (int k = 0; k < 7; ++k) x.out_hist[k] = data<E>(*out(6 + k));
+  const int64_t n = x.n, p_count = in(7).element_count(), groups = o.groups;
+  E* ft[6];
+  for (int k = 0; k < 6; ++k) {
+    ft[k] = data<E>(*out(k));
+    std::memset(ft[k], 0, sizeof(E) * n);
+  }
+  int32_t* count = data<int32_t>(*out(13));
+  E* worst = data<E>(*out(14));
+  std::fill(count, count + groups, 0);
+  std::fill(worst, worst + groups, E(0));
+
+  using Pairs = decltype(&pairs<E, true, true, true>);
+  // the sub-models that change the work per pair are compiled apart
+  static constexpr Pairs variants[8] = {
+      pairs<E, false, false, false>, pairs<E, false, false, true>,
+      pairs<E, false, true, false>,  pairs<E, false, true, true>,
+      pairs<E, true, false, false>,  pairs<E, true, false, true>,
+      pairs<E, true, true, false>,   pairs<E, true, true, true>};
+  const Pairs run = variants[4 * o.rolling + 2 * o.twisting + (o.friction == 0)];
+
+  // Split the listed entries (the lists' unused tail is empty) in two halves
+  // at a block boundary. Which thread evaluates a half never changes its sums,
+  // so results are the same bits with one thread or two.
+  int64_t listed = p_count;
+  while (listed > 0 && x.lo_id[listed - 1] >= n && x.hi_id[listed - 1] >= n) --listed;
+  const int64_t split = std::min(p_count, (listed / 2 + kBlock - 1) / kBlock * kBlock);
+  if (listed < kThreadedPairs) {
+    run(o, x, 0, p_count, ft, count, worst);
+    return ffi::Error::Success();
+  }
+  auto half = std::make_shared<Half<E>>();
+  half->ft.assign(6 * n, E(0));
+  half->count.assign(groups, 0);
+  half->worst.assign(groups, E(0));
+  auto second = [half, o, x, split, p_count, run, n]() {
+    E* hft[6];
+    for (int k = 0; k < 6; ++k) hft[k] = half->ft.data() + k * n;
+    run(o, x, split, p_count, hft, half->count.data(), half->worst.data());
+  };
+  if (pool.num_threads() > 1) {
+    pool.Schedule([half, second]() {
+      int waiting = 0;
+      if (half->state.compare_exchange_strong(waiting, 1)) {
+        second();
+        half->state.store(3, std::memory_order_release);
+      }
+    });
+  }
+  run(o, x, 0, split, ft, count, worst);
+  int waiting = 0;
+  if (half->state.compare_exchange_strong(waiting, 2)) {
+    second();  // no worker took it: this thread does, into the same sums
+  } else {
+    while (half->state.load(std::memory_order_acquire) != 3) std::this_thread::yield();
+  }
+  for (int k = 0; k < 6; ++k) {
+    const E* h = half->ft.data() + k * n;
+    for (int64_t i = 0; i < n; ++i) ft[k][i] += h[i];
+  }
+  for (int64_t k = 0; k < groups; ++k) {
+    count[k] += half->count[k];
+    const E w = half->worst[k];
+    worst[k] = (worst[k] != worst[k] || w != w) ? std::numeric_limits<E>::quiet_NaN()
+                                                : std::max(worst[k], w);
+  }
+  return ffi::Error::Success();
+}
+
+ffi::Error PairForces(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::RemainingRets rets,
+                      int32_t friction,
+                      int32_t onset, bool rolling, bool twisting, bool clip_attractive,
+                      int64_t groups, bool periodic, double box_x, double box_y, double box_z) {
+  if (args.size() != 17 || rets.size() != 15) {
+    return ffi::Error::InvalidArgument("jaxdem pair kernel: expected 17 operands and 15 results");
+  }
+  Options o{friction, onset, rolling, twisting, clip_attractive, groups, periodic,
+            {box_x, box_y, box_z}};
+  auto pos = args.get<ffi::AnyBuffer>(0);
+  if (!pos.has_value()) return pos.error();
+  switch (pos->element_type()) {
+    case ffi::DataType::F32:
+      return Run<float>(o, pool, args, rets);
+    case ffi::DataType::F64:
+      return Run<double>(o, pool, args, rets);
+    default:
+      return ffi::Error::InvalidArgument("jaxdem pair kernel: float32 or float64 only");
+  }
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemPairForces, PairForces,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .RemainingArgs()
+                                  .RemainingRets()
+                                  .Attr<int32_t>("friction")
+                                  .Attr<int32_t>("onset")
+                                  .Attr<bool>("rolling")
+                                  .Attr<bool>("twisting")
+                                  .Attr<bool>("clip_attractive")
+                                  .Attr<int64_t>("groups")
+                                  .Attr<bool>("periodic")
+                                  .Attr<double>("box_x")
+                                  .Attr<double>("box_y")
+                                  .Attr<double>("box_z"));

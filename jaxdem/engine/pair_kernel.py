@@ -1,0 +1,141 @@
+"""The pair contact forces as a compiled CPU kernel (``pair_kernel.cc``) behind ``jax.ffi``.
+
+On XLA's CPU backend the contact law, written as elementwise arrays over the
+pair list (``forces.pair_forces``), runs as a dozen fused loops whose stages
+are written to memory and read back, then scattered into per-particle sums.
+``pair_kernel.cc`` evaluates the same arithmetic pair by pair and accumulates
+as it goes. It is used in the forward pass on the CPU when it was built; the
+JAX law remains:
+
+- the reference: ``tests/test_pair_kernel.py`` checks the two agree to
+  round-off, in float32 and float64, for every contact model;
+- the law on every other backend, and wherever the kernel was not built (a
+  machine without a C++ compiler: ``pip install .`` then installs without it,
+  see ``setup.py``);
+- the derivative: :func:`pair_forces` is a ``jax.custom_jvp`` whose tangent
+  rule is ``jax.jvp`` of the JAX law, so forward and reverse mode
+  differentiate exactly what they did before (the primal under a derivative
+  comes from the JAX law too).
+
+Set ``JAXDEM_PAIR_KERNEL=0`` before the first step is traced to use the JAX
+law everywhere (:func:`enabled` reads it at trace time). Under ``vmap`` the
+kernel runs once per member (``vmap_method="sequential"``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import importlib.machinery
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["built", "enabled", "usable", "pair_forces"]
+
+_TARGET = "jaxdem_pair_forces"
+
+
+@functools.cache
+def _library() -> str | None:
+    """Path of the built kernel next to this file, or None when it was not built."""
+    here = Path(__file__).parent
+    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+        path = here / f"_pair_kernel{suffix}"
+        if path.exists():
+            return str(path)
+    return None
+
+
+@functools.cache
+def built() -> bool:
+    """Whether the kernel was built at install time and registered with XLA."""
+    path = _library()
+    if path is None or not hasattr(jax, "ffi"):
+        return False
+    lib = ctypes.CDLL(path)
+    jax.ffi.register_ffi_target(_TARGET, jax.ffi.pycapsule(lib.JaxdemPairForces), platform="cpu")
+    return True
+
+
+def enabled() -> bool:
+    """Built, not switched off (``JAXDEM_PAIR_KERNEL=0``), and the default backend the CPU."""
+    if os.environ.get("JAXDEM_PAIR_KERNEL", "1").strip().lower() in ("0", "off", "false", "no"):
+        return False
+    return built() and jax.default_backend() == "cpu"
+
+
+def usable(mat, particles) -> bool:
+    """Whether the kernel covers this call: :func:`enabled`, float32/64, scalar parameters."""
+    dtype = particles.radius.dtype
+    return (
+        enabled()
+        and dtype in (jnp.float32, jnp.float64)
+        and particles.radius.ndim == 1
+        and all(jnp.ndim(leaf) == 0 for leaf in jax.tree.leaves(mat))
+    )
+
+
+def _call(model, cfg, mat, dt, particles, lo, hi, hist):
+    """One ``ffi_call``: the same results as ``forces.pair_forces`` (see there)."""
+    dtype = particles.radius.dtype
+    n, p = particles.radius.shape[0], lo.shape[0]
+    rows = lambda v: v.stack(axis=1)  # noqa: E731  (N, 3) rows, as the state holds them
+    scalars = jnp.stack(
+        [jnp.asarray(x, dtype) for x in (
+            mat.k_n, mat.e_n, mat.k_t, mat.e_t, mat.mu_s, mat.mu_r, mat.mu_t, mat.beta, dt,
+        )]  # fmt: skip
+    )
+    operands = (
+        rows(particles.pos), rows(particles.pos_lo), rows(particles.vel), rows(particles.spin),
+        particles.radius, particles.radius_lo, particles.mass,
+        lo.astype(jnp.int32), hi.astype(jnp.int32),
+        hist.slip.x, hist.slip.y, hist.slip.z, hist.roll.x, hist.roll.y, hist.roll.z, hist.twist,
+        scalars,
+    )  # fmt: skip
+    groups = cfg.groups
+    tally = (groups,) if groups > 1 else ()
+    shapes = (
+        [jax.ShapeDtypeStruct((n,), dtype)] * 6
+        + [jax.ShapeDtypeStruct((p,), dtype)] * 7
+        + [jax.ShapeDtypeStruct(tally, jnp.int32), jax.ShapeDtypeStruct(tally, dtype)]
+    )
+    box = (0.0, 0.0, 0.0) if cfg.periodic_box is None else tuple(cfg.periodic_box)
+    out = jax.ffi.ffi_call(_TARGET, shapes, vmap_method="sequential")(
+        *operands,
+        friction=np.int32(0 if model.friction == "cundall" else 1),
+        onset=np.int32(0 if model.onset == "resolved" else 1),
+        rolling=bool(model.rolling),
+        twisting=bool(model.twisting),
+        clip_attractive=bool(model.clip_attractive),
+        groups=np.int64(groups),
+        periodic=cfg.periodic_box is not None,
+        box_x=np.float64(box[0]),
+        box_y=np.float64(box[1]),
+        box_z=np.float64(box[2]),
+    )
+    V3 = type(particles.pos)
+    force, torque = V3(*out[0:3]), V3(*out[3:6])
+    new_hist = type(hist)(V3(*out[6:9]), V3(*out[9:12]), out[12])
+    return force, torque, new_hist, out[13], out[14]
+
+
+def pair_forces(reference, model, cfg, mat, dt, particles, nbrs, hist):
+    """``reference(mat, dt, particles, nbrs, hist)`` evaluated by the kernel.
+
+    ``reference`` is the JAX law with ``model`` and ``cfg`` bound
+    (``forces.pair_forces``); it gives the derivatives.
+    """
+
+    @jax.custom_jvp
+    def kernel(mat, dt, particles, nbrs, hist):
+        return _call(model, cfg, mat, dt, particles, nbrs.lo, nbrs.hi, hist)
+
+    @kernel.defjvp
+    def _jvp(primals, tangents):
+        return jax.jvp(reference, primals, tangents)
+
+    return kernel(mat, dt, particles, nbrs, hist)
