@@ -38,16 +38,23 @@ class BuildKernel(build_ext):
     def build_extension(self, ext):
         include = _xla_ffi_include()
         if include is None:
-            print("jaxdem: jaxlib's XLA FFI headers not found; the CPU pair kernel is not built "
-                  "(the JAX contact law is used)", file=sys.stderr)
+            print(
+                "jaxdem: jaxlib's XLA FFI headers not found; the CPU pair kernel is not built "
+                "(the JAX contact law is used)",
+                file=sys.stderr,
+            )
             return
         ext.include_dirs.append(include)
-        ext.extra_compile_args = FLAGS + (["-march=native"] if self._accepts("-march=native") else [])
+        ext.extra_compile_args = FLAGS + (
+            ["-march=native"] if self._accepts("-march=native") else []
+        )
         try:
             super().build_extension(ext)
         except Exception as err:  # no compiler, or it failed: install without the kernel
-            print(f"jaxdem: the CPU pair kernel was not built ({err}); the JAX contact law "
-                  "is used", file=sys.stderr)
+            print(
+                f"jaxdem: the CPU pair kernel was not built ({err}); the JAX contact law is used",
+                file=sys.stderr,
+            )
 
     def _accepts(self, flag):
         compiler = (self.compiler.compiler_so or ["c++"])[0] if self.compiler else "c++"
@@ -56,8 +63,9 @@ class BuildKernel(build_ext):
             with open(src, "w") as f:
                 f.write("int main() { return 0; }\n")
             try:
-                out = subprocess.run([compiler, flag, "-c", src, "-o", os.path.join(tmp, "p.o")],
-                                     capture_output=True)
+                out = subprocess.run(
+                    [compiler, flag, "-c", src, "-o", os.path.join(tmp, "p.o")], capture_output=True
+                )
             except OSError:
                 return False
             return out.returncode == 0

@@ -21,14 +21,16 @@ def _settled_pile():
     )  # fmt: skip
 
 
-def test_the_options_reach_the_compiled_step_and_change_no_bit():
+def test_the_options_reach_the_compiled_step_and_change_no_bit(monkeypatch):
     """The step compiled with and without the options: fewer copies in the compiled
     program, and the same bits after 200 steps of a pile in contact (copy insertion
-    changes no arithmetic)."""
+    changes no arithmetic). With the JAX contact law, whose stages are the conditionals
+    the option is for (the CPU pair kernel has none: 186 copies against 190)."""
     import re
 
     import jax
 
+    monkeypatch.setenv("JAXDEM_PAIR_KERNEL", "0")
     assert compiler.options() == compiler.OPTIONS  # this jaxlib knows them
     sim = _settled_pile()
     fn = lambda s: jd.advance(s, 200).state  # noqa: E731

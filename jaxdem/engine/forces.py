@@ -131,7 +131,7 @@ def _tally(touching, ratio, owner, n: int, groups: int):
     """
     ratio = jnp.where(touching, ratio, 0.0)
     if groups == 1:
-        return jnp.sum(touching), jnp.max(ratio, initial=0.0)
+        return jnp.sum(touching, dtype=jnp.int32), jnp.max(ratio, initial=0.0)
     block = group_of(jnp.minimum(owner, n - 1), n, groups)
     count = jax.ops.segment_sum(touching.astype(jnp.int32), block, num_segments=groups)
     # The largest ratio as the largest bit pattern: non-negative floats order

@@ -28,6 +28,7 @@ import ctypes
 import functools
 import importlib.machinery
 import os
+import warnings
 from pathlib import Path
 
 import jax
@@ -56,8 +57,17 @@ def built() -> bool:
     path = _library()
     if path is None or not hasattr(jax, "ffi"):
         return False
-    lib = ctypes.CDLL(path)
-    jax.ffi.register_ffi_target(_TARGET, jax.ffi.pycapsule(lib.JaxdemPairForces), platform="cpu")
+    try:
+        lib = ctypes.CDLL(path)
+        capsule = jax.ffi.pycapsule(lib.JaxdemPairForces)
+        jax.ffi.register_ffi_target(_TARGET, capsule, platform="cpu")
+    except (OSError, AttributeError, RuntimeError, ValueError) as err:
+        warnings.warn(
+            f"jaxdem: the CPU pair kernel at {path} could not be loaded ({err}); the JAX "
+            "contact law is used. Reinstall jaxdem (pip install .) against this jaxlib.",
+            stacklevel=2,
+        )
+        return False
     return True
 
 
@@ -85,9 +95,20 @@ def _call(model, cfg, mat, dt, particles, lo, hi, hist):
     n, p = particles.radius.shape[0], lo.shape[0]
     rows = lambda v: v.stack(axis=1)  # noqa: E731  (N, 3) rows, as the state holds them
     scalars = jnp.stack(
-        [jnp.asarray(x, dtype) for x in (
-            mat.k_n, mat.e_n, mat.k_t, mat.e_t, mat.mu_s, mat.mu_r, mat.mu_t, mat.beta, dt,
-        )]  # fmt: skip
+        [
+            jnp.asarray(x, dtype)
+            for x in (
+                mat.k_n,
+                mat.e_n,
+                mat.k_t,
+                mat.e_t,
+                mat.mu_s,
+                mat.mu_r,
+                mat.mu_t,
+                mat.beta,
+                dt,
+            )
+        ]  # fmt: skip
     )
     operands = (
         rows(particles.pos), rows(particles.pos_lo), rows(particles.vel), rows(particles.spin),

@@ -1,0 +1,215 @@
+"""The compiled CPU pair kernel (jaxdem/engine/pair_kernel.py) against the JAX law.
+
+The kernel must give the JAX law's forces, torques, history and tally to
+round-off for every contact model, dtype, periodic box and packed ensemble;
+its derivatives are the JAX law's exactly; under ``vmap`` it runs per member;
+and a step with it follows the JAX law's trajectory.
+"""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxdem as jd
+from jaxdem.engine import forces, pair_kernel
+from jaxdem.neighbors.lists import NeighborConfig
+from jaxdem.physics.contact import ContactHistory, ContactModel
+from jaxdem.physics.material import Material
+from jaxdem.physics.vec import V3
+
+pytestmark = pytest.mark.skipif(
+    not pair_kernel.built(), reason="the CPU pair kernel was not built (no C++ compiler?)"
+)
+
+# round-off of one law evaluation, relative to each output's largest entry
+TOL = {"float32": 2e-5, "float64": 1e-12}
+
+MODELS = [
+    ContactModel(rolling=False, twisting=False),
+    ContactModel(rolling=True, twisting=True),
+    ContactModel(rolling=True, twisting=False, onset="step"),
+    ContactModel(friction="reset", rolling=False, twisting=True, clip_attractive=True),
+]
+
+
+class _Lists(NamedTuple):  # what the pair forces read of a NeighborList
+    lo: jax.Array
+    hi: jax.Array
+
+
+def _case(dtype, n=3000, box=0.1, seed=0):
+    """Jittered spheres in contact, their pair list (lo-major, as built) and a history."""
+    rng = np.random.default_rng(seed)
+    side = int(round(n ** (1 / 3))) + 1
+    grid = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)[:n]
+    radius = rng.uniform(0.95, 1.05, n) * box / side / 2
+    pos = (grid + 0.5) * (box / side) + rng.normal(0, 0.04 * box / side, (n, 3))
+    d = pos[:, None] - pos[None]
+    d -= box * np.round(d / box)  # periodic neighbours too, for the periodic case
+    dist = np.linalg.norm(d, axis=-1)
+    lo, hi = np.nonzero(np.triu(dist < 1.1 * (radius[:, None] + radius[None]), 1))
+    pad = 100  # empty entries at the end, as in a list with spare capacity
+    lo = np.concatenate([lo, np.full(pad, n)]).astype(np.int32)
+    hi = np.concatenate([hi, np.full(pad, n)]).astype(np.int32)
+    p = lo.shape[0]
+    a = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    col = lambda x: V3(*a(x.T))  # noqa: E731
+    particles = forces.Particles(
+        col(pos),
+        col(rng.normal(0, 1e-9, (n, 3))),
+        col(rng.normal(0, 0.05, (n, 3))),
+        col(rng.normal(0, 20.0, (n, 3))),
+        a(radius),
+        a(rng.uniform(1e-4, 2e-4, n)),
+        a(rng.normal(0, 1e-11, n)),
+    )
+    hist = ContactHistory(
+        col(rng.normal(0, 2e-6, (p, 3))),
+        col(rng.normal(0, 2e-2, (p, 3))),
+        a(rng.normal(0, 2e-2, p)),
+    )
+    mat = jax.tree.map(a, Material(1e3, 0.5, mu_s=0.5, mu_r=0.1, mu_t=0.1, e_t=0.8))
+    return particles, _Lists(jnp.asarray(lo), jnp.asarray(hi)), hist, mat, a(2e-4)
+
+
+def _config(p, groups=1, periodic_box=None):
+    return NeighborConfig(
+        cell_size=0.01, capacity=16, pair_capacity=p, wall_capacity=8, skin=1e-3,
+        groups=groups, periodic_box=periodic_box,
+    )  # fmt: skip
+
+
+def _assert_close(ref, got, tol):
+    leaves_r, tree_r = jax.tree.flatten(ref)
+    leaves_g, tree_g = jax.tree.flatten(got)
+    assert tree_r == tree_g
+    for r, g in zip(leaves_r, leaves_g, strict=True):
+        r, g = np.asarray(r), np.asarray(g)
+        assert r.shape == g.shape and r.dtype == g.dtype
+        scale = max(float(np.max(np.abs(r), initial=0.0)), 1e-300)
+        np.testing.assert_allclose(g, r, rtol=0, atol=tol * scale)
+
+
+@pytest.mark.parametrize(
+    "model", MODELS, ids=lambda m: f"{m.friction}-{m.rolling}-{m.twisting}-{m.onset}"
+)
+@pytest.mark.parametrize("layout", ["plain", "periodic", "groups"])
+def test_kernel_matches_the_jax_law(dtype, model, layout):
+    dtype = str(jnp.dtype(dtype))
+    particles, nbrs, hist, mat, dt = _case(dtype)
+    n, p = particles.radius.shape[0], nbrs.lo.shape[0]
+    cfg = _config(
+        p,
+        **{"plain": {}, "periodic": {"periodic_box": (0.1,) * 3}, "groups": {"groups": 3}}[layout],
+    )
+    ref = forces.pair_forces_law(model, cfg, mat, dt, particles, nbrs, hist)
+    got = jax.jit(lambda *a: pair_kernel._call(model, cfg, *a))(
+        mat, dt, particles, nbrs.lo, nbrs.hi, hist
+    )
+    assert int(jnp.sum(nbrs.lo < n)) > 4096  # enough for the kernel's two halves
+    assert int(jnp.sum(ref[3])) > 2000  # touching pairs
+    assert got[3].shape == ((3,) if layout == "groups" else ())
+    np.testing.assert_array_equal(got[3], ref[3])  # the touching pairs, exactly
+    _assert_close(ref, got, TOL[dtype])
+    # the same inputs give the same bits (the halves' sums do not depend on threads)
+    again = pair_kernel._call(model, cfg, mat, dt, particles, nbrs.lo, nbrs.hi, hist)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(again), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_small_lists_and_empty_lists():
+    """Below the threaded size one pass; a list with no pair gives zeros."""
+    particles, nbrs, hist, mat, dt = _case("float32", n=64)
+    model, cfg = MODELS[1], _config(nbrs.lo.shape[0])
+    ref = forces.pair_forces_law(model, cfg, mat, dt, particles, nbrs, hist)
+    _assert_close(
+        ref,
+        pair_kernel._call(model, cfg, mat, dt, particles, nbrs.lo, nbrs.hi, hist),
+        TOL["float32"],
+    )
+    empty = jnp.full_like(nbrs.lo, 64)
+    out = pair_kernel._call(model, cfg, mat, dt, particles, empty, empty, hist)
+    for leaf in jax.tree.leaves(out):
+        np.testing.assert_array_equal(leaf, 0)
+
+
+def test_derivatives_are_the_jax_laws():
+    """Forward and reverse mode through the dispatching pair forces are the JAX law's."""
+    particles, nbrs, hist, mat, dt = _case("float32", n=400)
+    model, cfg = MODELS[1], _config(nbrs.lo.shape[0])
+    assert pair_kernel.usable(mat, particles)
+
+    def energy(fn, k_n, vel):
+        m = Material(k_n, 0.5, mu_s=0.5, mu_r=0.1, mu_t=0.1, e_t=0.8)
+        f, t, h, _, _ = fn(model, cfg, m, dt, particles._replace(vel=vel), nbrs, hist)
+        return jnp.sum(f.x**2 + f.y * t.z) + jnp.sum(h.slip.x)
+
+    args = (jnp.float32(1e3), particles.vel)
+    g_kernel = jax.grad(lambda *a: energy(forces.pair_forces, *a), argnums=(0, 1))(*args)
+    g_law = jax.grad(lambda *a: energy(forces.pair_forces_law, *a), argnums=(0, 1))(*args)
+    for a, b in zip(jax.tree.leaves(g_kernel), jax.tree.leaves(g_law), strict=True):
+        np.testing.assert_array_equal(a, b)
+    tangent = (jnp.float32(1.0), jax.tree.map(jnp.ones_like, particles.vel))
+    _, t_kernel = jax.jvp(lambda *a: energy(forces.pair_forces, *a), args, tangent)
+    _, t_law = jax.jvp(lambda *a: energy(forces.pair_forces_law, *a), args, tangent)
+    np.testing.assert_array_equal(t_kernel, t_law)
+
+
+def test_vmap_evaluates_each_member():
+    particles, nbrs, hist, mat, dt = _case("float32", n=400)
+    model, cfg = MODELS[0], _config(nbrs.lo.shape[0])
+    scales = jnp.asarray([0.5, 1.0, 2.0], jnp.float32)
+
+    def one(scale):
+        p = particles._replace(vel=particles.vel * scale)
+        return forces.pair_forces(model, cfg, mat, dt, p, nbrs, hist)
+
+    batched = jax.jit(jax.vmap(one))(scales)
+    for i, s in enumerate(scales):
+        single = one(s)
+        for a, b in zip(jax.tree.leaves(batched), jax.tree.leaves(single), strict=True):
+            np.testing.assert_array_equal(a[i], b)
+
+
+def test_switched_off_and_on(monkeypatch):
+    particles, _, _, mat, _ = _case("float32", n=8)
+    assert pair_kernel.usable(mat, particles)
+    monkeypatch.setenv("JAXDEM_PAIR_KERNEL", "0")
+    assert not pair_kernel.enabled() and not pair_kernel.usable(mat, particles)
+    monkeypatch.setenv("JAXDEM_PAIR_KERNEL", "1")
+    wall_material = jax.tree.map(lambda x: jnp.full((2,), x), mat)  # per-wall arrays: the JAX law
+    assert not pair_kernel.usable(wall_material, particles)
+
+
+def _pile(dtype):
+    rng = np.random.default_rng(3)
+    n = 600
+    side = 9
+    grid = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)[:n]
+    pos = (grid + 0.5) * 0.00505 + rng.uniform(-2e-5, 2e-5, (n, 3)) + np.array([0.0, 0.0, 0.001])
+    mat = jd.Material(k_n=2e3, e_n=0.5, mu_s=0.5, mu_r=0.05, mu_t=0.05)
+    return jd.Simulation.create(
+        pos, 0.0025, density=2500.0, velocities=rng.normal(0, 0.05, (n, 3)), material=mat,
+        walls=jd.box((0.0, 0.0, 0.0), (0.047, 0.047, 0.2), mat), gravity=(0.0, 0.0, -9.81),
+        dt=2e-5, dtype=dtype,
+    )  # fmt: skip
+
+
+def test_a_run_follows_the_jax_law(dtype, monkeypatch):
+    """300 steps of a pile settling in a box, with the kernel and with the JAX law."""
+    dtype = str(jnp.dtype(dtype))
+    sim = _pile(dtype)
+    runs = {}
+    for flag in ("1", "0"):
+        monkeypatch.setenv("JAXDEM_PAIR_KERNEL", flag)
+        jax.clear_caches()  # the switch is read when the step is traced
+        runs[flag] = sim.run(300).state
+    a, b = runs["1"], runs["0"]
+    assert int(a.diagnostics.n_pair_contacts) == int(b.diagnostics.n_pair_contacts) > 50
+    scale = float(jnp.max(jnp.abs(b.vel)))
+    tol = {"float32": 1e-3, "float64": 1e-9}[dtype]
+    np.testing.assert_allclose(a.vel, b.vel, rtol=0, atol=tol * scale)
+    np.testing.assert_allclose(a.pos, b.pos, rtol=0, atol=tol * 0.0025)
