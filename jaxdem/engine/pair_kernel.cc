@@ -21,6 +21,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <functional>
 #include <limits>
 #include <memory>
 #include <thread>
@@ -435,47 +436,113 @@ inline T* data(ffi::AnyBuffer b) {
   return reinterpret_cast<T*>(b.untyped_data());
 }
 
-// The second half of the list, evaluated by one of XLA's intra-op threads into
-// its own sums, or by the calling thread when none picked it up in time.
-template <typename E>
-struct Half {
-  std::vector<E> ft;  // six columns of n
-  std::vector<int32_t> count;
-  std::vector<E> worst;
+// Work handed to one of XLA's intra-op threads, or taken back by the calling
+// thread when no worker picked it up by the time it is needed (so a busy pool
+// never blocks the call). Which thread does the work never changes its results.
+struct Handoff {
   std::atomic<int> state{0};  // 0 waiting, 1 taken by a worker, 2 taken back, 3 done
 };
+
+template <typename F>
+void share(ffi::ThreadPool& pool, F mine, F theirs) {
+  auto handoff = std::make_shared<Handoff>();
+  if (pool.num_threads() > 1) {
+    pool.Schedule([handoff, theirs]() {
+      int waiting = 0;
+      if (handoff->state.compare_exchange_strong(waiting, 1)) {
+        theirs();
+        handoff->state.store(3, std::memory_order_release);
+      }
+    });
+  }
+  mine();
+  int waiting = 0;
+  if (handoff->state.compare_exchange_strong(waiting, 2)) {
+    theirs();
+  } else {
+    while (handoff->state.load(std::memory_order_acquire) != 3) std::this_thread::yield();
+  }
+}
+
+// One member's operands and results (a batch under vmap holds several).
+template <typename E>
+struct Member {
+  Inputs<E> x;
+  int64_t p_count;
+  E* ft[6];
+  int32_t* count;
+  E* worst;
+};
+
+// Sums of the second half of a member's list, added to the first half's last.
+template <typename E>
+struct Half {
+  std::vector<E> ft;
+  std::vector<int32_t> count;
+  std::vector<E> worst;
+  Half(int64_t n, int64_t groups) : ft(6 * n, E(0)), count(groups, 0), worst(groups, E(0)) {}
+};
+
+template <typename E>
+using PairsFn = void (*)(const Options&, const Inputs<E>&, int64_t, int64_t, E* const*,
+                         int32_t*, E*);
+
+// A member's list is split in two halves at a block boundary once it holds
+// kThreadedPairs listed entries (its unused tail is empty): the first half is
+// summed into the results, the second into ``half``, added in a fixed order.
+// The halves run on two threads (``pool``) or one; the bits are the same.
+template <typename E>
+void member(const Options& o, PairsFn<E> run, const Member<E>& m, ffi::ThreadPool* pool) {
+  const int64_t n = m.x.n, groups = o.groups;
+  for (int k = 0; k < 6; ++k) std::memset(m.ft[k], 0, sizeof(E) * n);
+  std::fill(m.count, m.count + groups, 0);
+  std::fill(m.worst, m.worst + groups, E(0));
+  int64_t listed = m.p_count;
+  while (listed > 0 && m.x.lo_id[listed - 1] >= n && m.x.hi_id[listed - 1] >= n) --listed;
+  if (listed < kThreadedPairs) {
+    run(o, m.x, 0, m.p_count, m.ft, m.count, m.worst);
+    return;
+  }
+  const int64_t split = std::min(m.p_count, (listed / 2 + kBlock - 1) / kBlock * kBlock);
+  auto half = std::make_shared<Half<E>>(n, groups);
+  const Member<E> mm = m;
+  auto first = [&o, run, &mm, split]() { run(o, mm.x, 0, split, mm.ft, mm.count, mm.worst); };
+  std::function<void()> second = [o, run, mm, split, half, n]() {
+    E* hft[6];
+    for (int k = 0; k < 6; ++k) hft[k] = half->ft.data() + k * n;
+    run(o, mm.x, split, mm.p_count, hft, half->count.data(), half->worst.data());
+  };
+  if (pool != nullptr) {
+    share<std::function<void()>>(*pool, first, second);
+  } else {
+    first();
+    second();
+  }
+  for (int k = 0; k < 6; ++k) {
+    const E* h = half->ft.data() + k * n;
+    for (int64_t i = 0; i < n; ++i) m.ft[k][i] += h[i];
+  }
+  for (int64_t k = 0; k < groups; ++k) {
+    m.count[k] += half->count[k];
+    const E w = half->worst[k];
+    m.worst[k] = (m.worst[k] != m.worst[k] || w != w) ? std::numeric_limits<E>::quiet_NaN()
+                                                      : std::max(m.worst[k], w);
+  }
+}
 
 template <typename E>
 ffi::Error Run(const Options& o, ffi::ThreadPool pool, ffi::RemainingArgs args,
                ffi::RemainingRets rets) {
   auto in = [&](size_t i) { return args.get<ffi::AnyBuffer>(i).value(); };
   auto out = [&](size_t i) { return rets.get<ffi::AnyBuffer>(i).value(); };
-  Inputs<E> x;
-  x.n = in(0).dimensions()[0];
-  x.pos = data<E>(in(0));
-  x.pos_lo = data<E>(in(1));
-  x.vel = data<E>(in(2));
-  x.spin = data<E>(in(3));
-  x.radius = data<E>(in(4));
-  x.radius_lo = data<E>(in(5));
-  x.mass = data<E>(in(6));
-  x.lo_id = data<int32_t>(in(7));
-  x.hi_id = data<int32_t>(in(8));
-  for (int k = 0; k < 7; ++k) x.hist[k] = data<E>(in(9 + k));
-  x.par = data<E>(in(16));
-  for (int k = 0; k < 7; ++k) x.out_hist[k] = data<E>(*out(6 + k));
-  const int64_t n = x.n, p_count = in(7).element_count(), groups = o.groups;
-  E* ft[6];
-  for (int k = 0; k < 6; ++k) {
-    ft[k] = data<E>(*out(k));
-    std::memset(ft[k], 0, sizeof(E) * n);
-  }
-  int32_t* count = data<int32_t>(*out(13));
-  E* worst = data<E>(*out(14));
-  std::fill(count, count + groups, 0);
-  std::fill(worst, worst + groups, E(0));
-
-  using Pairs = decltype(&pairs<E, true, true, true>);
+  // Under vmap every operand has a leading batch axis (vmap_method="broadcast_all").
+  const auto radius_dims = in(4).dimensions();
+  const bool batched = radius_dims.size() == 2;
+  const int64_t batch = batched ? radius_dims[0] : 1;
+  const int64_t n = radius_dims[radius_dims.size() - 1];
+  const int64_t p_count = in(7).element_count() / batch;
+  const int64_t groups = o.groups;
+  using Pairs = PairsFn<E>;
   // the sub-models that change the work per pair are compiled apart
   static constexpr Pairs variants[8] = {
       pairs<E, false, false, false>, pairs<E, false, false, true>,
@@ -483,52 +550,42 @@ ffi::Error Run(const Options& o, ffi::ThreadPool pool, ffi::RemainingArgs args,
       pairs<E, true, false, false>,  pairs<E, true, false, true>,
       pairs<E, true, true, false>,   pairs<E, true, true, true>};
   const Pairs run = variants[4 * o.rolling + 2 * o.twisting + (o.friction == 0)];
-
-  // Split the listed entries (the lists' unused tail is empty) in two halves
-  // at a block boundary. Which thread evaluates a half never changes its sums,
-  // so results are the same bits with one thread or two.
-  int64_t listed = p_count;
-  while (listed > 0 && x.lo_id[listed - 1] >= n && x.hi_id[listed - 1] >= n) --listed;
-  const int64_t split = std::min(p_count, (listed / 2 + kBlock - 1) / kBlock * kBlock);
-  if (listed < kThreadedPairs) {
-    run(o, x, 0, p_count, ft, count, worst);
+  std::vector<Member<E>> members(batch);
+  for (int64_t b = 0; b < batch; ++b) {
+    Member<E>& m = members[b];
+    Inputs<E>& x = m.x;
+    x.n = n;
+    x.pos = data<E>(in(0)) + b * 3 * n;
+    x.pos_lo = data<E>(in(1)) + b * 3 * n;
+    x.vel = data<E>(in(2)) + b * 3 * n;
+    x.spin = data<E>(in(3)) + b * 3 * n;
+    x.radius = data<E>(in(4)) + b * n;
+    x.radius_lo = data<E>(in(5)) + b * n;
+    x.mass = data<E>(in(6)) + b * n;
+    x.lo_id = data<int32_t>(in(7)) + b * p_count;
+    x.hi_id = data<int32_t>(in(8)) + b * p_count;
+    for (int k = 0; k < 7; ++k) x.hist[k] = data<E>(in(9 + k)) + b * p_count;
+    x.par = data<E>(in(16)) + b * 9;
+    for (int k = 0; k < 7; ++k) x.out_hist[k] = data<E>(*out(6 + k)) + b * p_count;
+    m.p_count = p_count;
+    for (int k = 0; k < 6; ++k) m.ft[k] = data<E>(*out(k)) + b * n;
+    m.count = data<int32_t>(*out(13)) + b * groups;
+    m.worst = data<E>(*out(14)) + b * groups;
+  }
+  if (batch == 1) {
+    member<E>(o, run, members[0], &pool);
     return ffi::Error::Success();
   }
-  auto half = std::make_shared<Half<E>>();
-  half->ft.assign(6 * n, E(0));
-  half->count.assign(groups, 0);
-  half->worst.assign(groups, E(0));
-  auto second = [half, o, x, split, p_count, run, n]() {
-    E* hft[6];
-    for (int k = 0; k < 6; ++k) hft[k] = half->ft.data() + k * n;
-    run(o, x, split, p_count, hft, half->count.data(), half->worst.data());
+  // a batch: the members shared between two threads, each member on one
+  const int64_t mid = (batch + 1) / 2;
+  std::function<void()> mine = [&o, run, &members, mid]() {
+    for (int64_t b = 0; b < mid; ++b) member<E>(o, run, members[b], nullptr);
   };
-  if (pool.num_threads() > 1) {
-    pool.Schedule([half, second]() {
-      int waiting = 0;
-      if (half->state.compare_exchange_strong(waiting, 1)) {
-        second();
-        half->state.store(3, std::memory_order_release);
-      }
-    });
-  }
-  run(o, x, 0, split, ft, count, worst);
-  int waiting = 0;
-  if (half->state.compare_exchange_strong(waiting, 2)) {
-    second();  // no worker took it: this thread does, into the same sums
-  } else {
-    while (half->state.load(std::memory_order_acquire) != 3) std::this_thread::yield();
-  }
-  for (int k = 0; k < 6; ++k) {
-    const E* h = half->ft.data() + k * n;
-    for (int64_t i = 0; i < n; ++i) ft[k][i] += h[i];
-  }
-  for (int64_t k = 0; k < groups; ++k) {
-    count[k] += half->count[k];
-    const E w = half->worst[k];
-    worst[k] = (worst[k] != worst[k] || w != w) ? std::numeric_limits<E>::quiet_NaN()
-                                                : std::max(worst[k], w);
-  }
+  auto shared = std::make_shared<std::vector<Member<E>>>(members);
+  std::function<void()> theirs = [o, run, shared, mid]() {
+    for (size_t b = mid; b < shared->size(); ++b) member<E>(o, run, (*shared)[b], nullptr);
+  };
+  share<std::function<void()>>(pool, mine, theirs);
   return ffi::Error::Success();
 }
 

@@ -18,8 +18,9 @@ JAX law remains:
   comes from the JAX law too).
 
 Set ``JAXDEM_PAIR_KERNEL=0`` before the first step is traced to use the JAX
-law everywhere (:func:`enabled` reads it at trace time). Under ``vmap`` the
-kernel runs once per member (``vmap_method="sequential"``).
+law everywhere (:func:`enabled` reads it at trace time). Under ``vmap`` one
+call evaluates every member (``vmap_method="broadcast_all"``), the members
+shared between two threads, each member's sums as in a call of its own.
 """
 
 from __future__ import annotations
@@ -125,7 +126,7 @@ def _call(model, cfg, mat, dt, particles, lo, hi, hist):
         + [jax.ShapeDtypeStruct(tally, jnp.int32), jax.ShapeDtypeStruct(tally, dtype)]
     )
     box = (0.0, 0.0, 0.0) if cfg.periodic_box is None else tuple(cfg.periodic_box)
-    out = jax.ffi.ffi_call(_TARGET, shapes, vmap_method="sequential")(
+    out = jax.ffi.ffi_call(_TARGET, shapes, vmap_method="broadcast_all")(
         *operands,
         friction=np.int32(0 if model.friction == "cundall" else 1),
         onset=np.int32(0 if model.onset == "resolved" else 1),
