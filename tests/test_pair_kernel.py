@@ -6,6 +6,7 @@ its derivatives are the JAX law's exactly; under ``vmap`` it runs per member;
 and a step with it follows the JAX law's trajectory.
 """
 
+import shutil
 from typing import NamedTuple
 
 import jax
@@ -20,9 +21,23 @@ from jaxdem.physics.contact import ContactHistory, ContactModel
 from jaxdem.physics.material import Material
 from jaxdem.physics.vec import V3
 
-pytestmark = pytest.mark.skipif(
-    not pair_kernel.built(), reason="the CPU pair kernel was not built (no C++ compiler?)"
+needs_kernel = pytest.mark.skipif(
+    not pair_kernel.built(), reason="the CPU pair kernel was not built (no C++ compiler)"
 )
+
+
+@pytest.fixture(autouse=True)
+def _kernel_on(monkeypatch):
+    monkeypatch.delenv("JAXDEM_PAIR_KERNEL", raising=False)  # as installed, whatever the shell says
+
+
+def test_built_wherever_a_compiler_is():
+    """``pip install .`` builds the kernel on a machine with a C++ compiler: a silent
+    failure would skip every test below and leave the JAX law in its place."""
+    if shutil.which("c++") is None and shutil.which("g++") is None:
+        pytest.skip("no C++ compiler on this machine")
+    assert pair_kernel.built(), "the CPU pair kernel was not built: see pip install's log"
+
 
 # round-off of one law evaluation, relative to each output's largest entry
 TOL = {"float32": 2e-5, "float64": 1e-12}
@@ -93,6 +108,7 @@ def _assert_close(ref, got, tol):
         np.testing.assert_allclose(g, r, rtol=0, atol=tol * scale)
 
 
+@needs_kernel
 @pytest.mark.parametrize(
     "model", MODELS, ids=lambda m: f"{m.friction}-{m.rolling}-{m.twisting}-{m.onset}"
 )
@@ -120,6 +136,7 @@ def test_kernel_matches_the_jax_law(dtype, model, layout):
         np.testing.assert_array_equal(a, b)
 
 
+@needs_kernel
 def test_small_lists_and_empty_lists():
     """Below the threaded size one pass; a list with no pair gives zeros."""
     particles, nbrs, hist, mat, dt = _case("float32", n=64)
@@ -136,6 +153,7 @@ def test_small_lists_and_empty_lists():
         np.testing.assert_array_equal(leaf, 0)
 
 
+@needs_kernel
 def test_derivatives_are_the_jax_laws():
     """Forward and reverse mode through the dispatching pair forces are the JAX law's."""
     particles, nbrs, hist, mat, dt = _case("float32", n=400)
@@ -158,6 +176,7 @@ def test_derivatives_are_the_jax_laws():
     np.testing.assert_array_equal(t_kernel, t_law)
 
 
+@needs_kernel
 def test_vmap_evaluates_each_member():
     particles, nbrs, hist, mat, dt = _case("float32", n=400)
     model, cfg = MODELS[0], _config(nbrs.lo.shape[0])
@@ -174,6 +193,7 @@ def test_vmap_evaluates_each_member():
             np.testing.assert_array_equal(a[i], b)
 
 
+@needs_kernel
 def test_switched_off_and_on(monkeypatch):
     particles, _, _, mat, _ = _case("float32", n=8)
     assert pair_kernel.usable(mat, particles)
@@ -198,6 +218,7 @@ def _pile(dtype):
     )  # fmt: skip
 
 
+@needs_kernel
 def test_a_run_follows_the_jax_law(dtype, monkeypatch):
     """300 steps of a pile settling in a box, with the kernel and with the JAX law."""
     dtype = str(jnp.dtype(dtype))

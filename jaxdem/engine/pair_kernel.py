@@ -28,6 +28,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import importlib.machinery
+import importlib.metadata
 import os
 import warnings
 from pathlib import Path
@@ -43,12 +44,22 @@ _TARGET = "jaxdem_pair_forces"
 
 @functools.cache
 def _library() -> str | None:
-    """Path of the built kernel next to this file, or None when it was not built."""
-    here = Path(__file__).parent
-    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
-        path = here / f"_pair_kernel{suffix}"
-        if path.exists():
-            return str(path)
+    """Path of the built kernel, or None when it was not built.
+
+    Next to this file (an installed or editable copy), else in the installed
+    distribution: ``python -m pytest`` in a checkout imports the checkout's
+    sources, while ``pip install .`` put the kernel it built beside the
+    installed copy.
+    """
+    places = [Path(__file__).parent]
+    # every copy on the path: a checkout's own build metadata comes first
+    for dist in importlib.metadata.distributions(name="jaxdem"):
+        places.append(Path(str(dist.locate_file("jaxdem/engine"))))
+    for place in places:
+        for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+            path = place / f"_pair_kernel{suffix}"
+            if path.exists():
+                return str(path)
     return None
 
 
