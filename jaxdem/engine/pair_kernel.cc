@@ -338,6 +338,13 @@ struct Inputs {
   E* out_hist[7];
 };
 
+// The larger of two tallies of overlap ratios; a NaN in either wins (forces._tally
+// propagates it).
+template <typename E>
+inline E nan_max(E a, E b) {
+  return (a != a || b != b) ? std::numeric_limits<E>::quiet_NaN() : std::max(a, b);
+}
+
 // Entries [q_begin, q_end) of the pair list: the law, the history written out,
 // forces and torques added into ``ft`` (six columns of n), the tally into
 // ``count`` and ``worst`` (one per group).
@@ -392,15 +399,17 @@ void pairs(const Options& o, const Inputs<E>& in, int64_t q_begin, int64_t q_end
     // the lists run lo by lo, so lo's sums are kept in registers along a run
     int64_t run = -1;
     E fl[3] = {0, 0, 0}, tl[3] = {0, 0, 0};
+    auto flush = [&]() {  // the run's sums into lo's (an empty entry's are dropped)
+      if (run < 0 || run >= n) return;
+      for (int c = 0; c < 3; ++c) {
+        f[c][run] += fl[c];
+        t[c][run] += tl[c];
+      }
+    };
     for (int j = 0; j < m; ++j) {
       const int64_t lo = lo_id[q0 + j], hi = hi_id[q0 + j];
       if (lo != run) {
-        if (run >= 0 && run < n) {
-          for (int c = 0; c < 3; ++c) {
-            f[c][run] += fl[c];
-            t[c][run] += tl[c];
-          }
-        }
+        flush();
         run = lo;
         for (int c = 0; c < 3; ++c) fl[c] = tl[c] = 0;
       }
@@ -417,17 +426,10 @@ void pairs(const Options& o, const Inputs<E>& in, int64_t q_begin, int64_t q_end
       if (b.touch[j] > 0) {
         const int64_t k = groups == 1 ? 0 : std::min(lo, n - 1) / block;
         count[k] += 1;
-        const E r = b.ratio[j];
-        // a NaN ratio wins and stays (forces._tally propagates it)
-        worst[k] = (worst[k] != worst[k]) ? worst[k] : ((r != r || r > worst[k]) ? r : worst[k]);
+        worst[k] = nan_max(worst[k], b.ratio[j]);
       }
     }
-    if (run >= 0 && run < n) {
-      for (int c = 0; c < 3; ++c) {
-        f[c][run] += fl[c];
-        t[c][run] += tl[c];
-      }
-    }
+    flush();
   }
 }
 
@@ -524,9 +526,7 @@ void member(const Options& o, PairsFn<E> run, const Member<E>& m, ffi::ThreadPoo
   }
   for (int64_t k = 0; k < groups; ++k) {
     m.count[k] += half->count[k];
-    const E w = half->worst[k];
-    m.worst[k] = (m.worst[k] != m.worst[k] || w != w) ? std::numeric_limits<E>::quiet_NaN()
-                                                      : std::max(m.worst[k], w);
+    m.worst[k] = nan_max(m.worst[k], half->worst[k]);
   }
 }
 
