@@ -155,7 +155,11 @@ def test_small_lists_and_empty_lists():
 
 @needs_kernel
 def test_derivatives_are_the_jax_laws():
-    """Forward and reverse mode through the dispatching pair forces are the JAX law's."""
+    """Forward and reverse mode through the dispatching pair forces are the JAX law's.
+
+    The derivative is the law's, taken at the kernel's primal (the one the
+    forward run follows), so the two agree to the round-off of the primal.
+    """
     particles, nbrs, hist, mat, dt = _case("float32", n=400)
     model, cfg = MODELS[1], _config(nbrs.lo.shape[0])
     assert pair_kernel.usable(mat, particles)
@@ -168,12 +172,11 @@ def test_derivatives_are_the_jax_laws():
     args = (jnp.float32(1e3), particles.vel)
     g_kernel = jax.grad(lambda *a: energy(forces.pair_forces, *a), argnums=(0, 1))(*args)
     g_law = jax.grad(lambda *a: energy(forces.pair_forces_law, *a), argnums=(0, 1))(*args)
-    for a, b in zip(jax.tree.leaves(g_kernel), jax.tree.leaves(g_law), strict=True):
-        np.testing.assert_array_equal(a, b)
+    _assert_close(g_law, g_kernel, TOL["float32"])
     tangent = (jnp.float32(1.0), jax.tree.map(jnp.ones_like, particles.vel))
     _, t_kernel = jax.jvp(lambda *a: energy(forces.pair_forces, *a), args, tangent)
     _, t_law = jax.jvp(lambda *a: energy(forces.pair_forces_law, *a), args, tangent)
-    np.testing.assert_array_equal(t_kernel, t_law)
+    _assert_close(t_law, t_kernel, TOL["float32"])
 
 
 @needs_kernel

@@ -13,9 +13,10 @@ JAX law remains:
   machine without a C++ compiler: ``pip install .`` then installs without it,
   see ``setup.py``);
 - the derivative: :func:`pair_forces` is a ``jax.custom_jvp`` whose tangent
-  rule is ``jax.jvp`` of the JAX law, so forward and reverse mode
-  differentiate exactly what they did before (the primal under a derivative
-  comes from the JAX law too).
+  rule is ``jax.jvp`` of the JAX law in the inputs that move (symbolic zeros
+  elsewhere), taken at the kernel's primal: forward and reverse mode follow
+  the trajectory of the forward run, and a checkpointed gradient's forward
+  sweep runs the kernel alone.
 
 Set ``JAXDEM_PAIR_KERNEL=0`` before the first step is traced to use the JAX
 law everywhere (:func:`enabled` reads it at trace time). Under ``vmap`` one
@@ -36,6 +37,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import SymbolicZero
 
 __all__ = ["built", "enabled", "usable", "pair_forces"]
 
@@ -167,8 +169,26 @@ def pair_forces(reference, model, cfg, mat, dt, particles, nbrs, hist):
     def kernel(mat, dt, particles, nbrs, hist):
         return _call(model, cfg, mat, dt, particles, nbrs.lo, nbrs.hi, hist)
 
-    @kernel.defjvp
     def _jvp(primals, tangents):
-        return jax.jvp(reference, primals, tangents)
+        # Only the inputs that move are differentiated: instantiated zeros for
+        # radius, mass, the low parts, the indices and the constant parameters
+        # would each carry a tangent through the law and, in reverse mode, a
+        # transpose (with them the gradient of benchmarks/gradient.py was 1.2x
+        # slower than the JAX law's, 2.5x in forward mode).
+        leaves, treedef = jax.tree.flatten(primals)
+        dleaves = jax.tree.leaves(tangents, is_leaf=lambda t: isinstance(t, SymbolicZero))
+        moving = [i for i, t in enumerate(dleaves) if not isinstance(t, SymbolicZero)]
 
+        def law(*values):
+            full = list(leaves)
+            for i, v in zip(moving, values, strict=True):
+                full[i] = v
+            return reference(*jax.tree.unflatten(treedef, full))
+
+        _, dout = jax.jvp(law, [leaves[i] for i in moving], [dleaves[i] for i in moving])
+        # The primal is the kernel's: the law's own sums are then dead code, and
+        # a checkpointed gradient's forward sweep runs the kernel alone.
+        return kernel(*primals), dout
+
+    kernel.defjvp(_jvp, symbolic_zeros=True)
     return kernel(mat, dt, particles, nbrs, hist)
