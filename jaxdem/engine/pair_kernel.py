@@ -26,68 +26,25 @@ shared between two threads, each member's sums as in a call of its own.
 
 from __future__ import annotations
 
-import ctypes
-import functools
-import importlib.machinery
-import importlib.metadata
-import os
-import warnings
-from pathlib import Path
-
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.custom_derivatives import SymbolicZero
+
+from . import _ffi
 
 __all__ = ["built", "enabled", "usable", "pair_forces"]
 
 _TARGET = "jaxdem_pair_forces"
 
 
-@functools.cache
-def _library() -> str | None:
-    """Path of the built kernel, or None when it was not built.
-
-    Next to this file (an installed or editable copy), else in the installed
-    distribution: ``python -m pytest`` in a checkout imports the checkout's
-    sources, while ``pip install .`` put the kernel it built beside the
-    installed copy.
-    """
-    places = [Path(__file__).parent]
-    # every copy on the path: a checkout's own build metadata comes first
-    for dist in importlib.metadata.distributions(name="jaxdem"):
-        places.append(Path(str(dist.locate_file("jaxdem/engine"))))
-    for place in places:
-        for suffix in importlib.machinery.EXTENSION_SUFFIXES:
-            path = place / f"_pair_kernel{suffix}"
-            if path.exists():
-                return str(path)
-    return None
-
-
-@functools.cache
 def built() -> bool:
     """Whether the kernel was built at install time and registered with XLA."""
-    path = _library()
-    if path is None or not hasattr(jax, "ffi"):
-        return False
-    try:
-        lib = ctypes.CDLL(path)
-        capsule = jax.ffi.pycapsule(lib.JaxdemPairForces)
-        jax.ffi.register_ffi_target(_TARGET, capsule, platform="cpu")
-    except (OSError, AttributeError, RuntimeError, ValueError) as err:
-        warnings.warn(
-            f"jaxdem: the CPU pair kernel at {path} could not be loaded ({err}); the JAX "
-            "contact law is used. Reinstall jaxdem (pip install .) against this jaxlib.",
-            stacklevel=2,
-        )
-        return False
-    return True
+    return _ffi.register("_pair_kernel", (("JaxdemPairForces", _TARGET),))
 
 
 def enabled() -> bool:
     """Built, not switched off (``JAXDEM_PAIR_KERNEL=0``), and the default backend the CPU."""
-    if os.environ.get("JAXDEM_PAIR_KERNEL", "1").strip().lower() in ("0", "off", "false", "no"):
+    if _ffi.switched_off("JAXDEM_PAIR_KERNEL"):
         return False
     return built() and jax.default_backend() == "cpu"
 
@@ -162,33 +119,11 @@ def pair_forces(reference, model, cfg, mat, dt, particles, nbrs, hist):
     """``reference(mat, dt, particles, nbrs, hist)`` evaluated by the kernel.
 
     ``reference`` is the JAX law with ``model`` and ``cfg`` bound
-    (``forces.pair_forces``); it gives the derivatives.
+    (``forces.pair_forces``); it gives the derivatives
+    (:func:`jaxdem.engine._ffi.with_reference_jvp`).
     """
 
-    @jax.custom_jvp
     def kernel(mat, dt, particles, nbrs, hist):
         return _call(model, cfg, mat, dt, particles, nbrs.lo, nbrs.hi, hist)
 
-    def _jvp(primals, tangents):
-        # Only the inputs that move are differentiated: instantiated zeros for
-        # radius, mass, the low parts, the indices and the constant parameters
-        # would each carry a tangent through the law and, in reverse mode, a
-        # transpose (with them the gradient of benchmarks/gradient.py was 1.2x
-        # slower than the JAX law's, 2.5x in forward mode).
-        leaves, treedef = jax.tree.flatten(primals)
-        dleaves = jax.tree.leaves(tangents, is_leaf=lambda t: isinstance(t, SymbolicZero))
-        moving = [i for i, t in enumerate(dleaves) if not isinstance(t, SymbolicZero)]
-
-        def law(*values):
-            full = list(leaves)
-            for i, v in zip(moving, values, strict=True):
-                full[i] = v
-            return reference(*jax.tree.unflatten(treedef, full))
-
-        _, dout = jax.jvp(law, [leaves[i] for i in moving], [dleaves[i] for i in moving])
-        # The primal is the kernel's: the law's own sums are then dead code, and
-        # a checkpointed gradient's forward sweep runs the kernel alone.
-        return kernel(*primals), dout
-
-    kernel.defjvp(_jvp, symbolic_zeros=True)
-    return kernel(mat, dt, particles, nbrs, hist)
+    return _ffi.with_reference_jvp(kernel, reference, mat, dt, particles, nbrs, hist)
