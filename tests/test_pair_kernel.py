@@ -237,3 +237,92 @@ def test_a_run_follows_the_jax_law(dtype, monkeypatch):
     tol = {"float32": 1e-3, "float64": 1e-9}[dtype]
     np.testing.assert_allclose(a.vel, b.vel, rtol=0, atol=tol * scale)
     np.testing.assert_allclose(a.pos, b.pos, rtol=0, atol=tol * 0.0025)
+
+
+class _WallLists(NamedTuple):  # what the wall forces read of a NeighborList
+    wall_p: jax.Array
+    wall_w: jax.Array
+
+
+def _wall_case(dtype, n=3000, box=0.1):
+    """The spheres of :func:`_case` in a closed box that oscillates up and down, every
+    sphere listed with every wall it is near (some through it), empty entries last."""
+    particles, _, _, mat, dt = _case(dtype, n=n, box=box)
+    pos = np.asarray(particles.pos.stack(axis=1), np.float64)
+    r = np.asarray(particles.radius, np.float64)
+    lo, hi = np.full(3, 0.004), np.full(3, box - 0.004)  # walls just inside the outer layer
+    walls = jd.box(lo, hi, Material(2e3, 0.6, mu_s=0.3, mu_r=0.05, mu_t=0.2, e_t=0.7),
+                   open_top=False)  # fmt: skip
+    walls = walls.oscillating((0.0, 0.0, 2e-4), 60.0, 0.3)  # the sides slide along them
+    walls = jax.tree.map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(
+        jnp.asarray(x).dtype, jnp.floating) else x, walls)  # fmt: skip
+    dist = (pos @ np.asarray(walls.normal, np.float64).T) - np.sum(
+        np.asarray(walls.point) * np.asarray(walls.normal), axis=1
+    )
+    p, w = np.nonzero(dist < r[:, None] + 0.002)
+    pad = 70
+    wall_p = np.concatenate([p, np.full(pad, n)]).astype(np.int32)
+    wall_w = np.concatenate([w, np.zeros(pad)]).astype(np.int32)
+    q = wall_p.shape[0]
+    rng = np.random.default_rng(4)
+    col = lambda x: V3(*jnp.asarray(x.T, dtype))  # noqa: E731
+    hist = ContactHistory(
+        col(rng.normal(0, 2e-6, (q, 3))),
+        col(rng.normal(0, 2e-2, (q, 3))),
+        jnp.asarray(rng.normal(0, 2e-2, q), dtype),
+    )
+    return walls, particles, _WallLists(jnp.asarray(wall_p), jnp.asarray(wall_w)), hist, dt
+
+
+@needs_kernel
+@pytest.mark.parametrize(
+    "model", MODELS, ids=lambda m: f"{m.friction}-{m.rolling}-{m.twisting}-{m.onset}"
+)
+@pytest.mark.parametrize("groups", [1, 3])
+def test_wall_kernel_matches_the_jax_law(dtype, model, groups):
+    dtype = str(jnp.dtype(dtype))
+    walls, particles, nbrs, hist, dt = _wall_case(dtype)
+    time = jnp.asarray(0.013, dtype)
+    assert pair_kernel.walls_usable(walls, particles)
+    law = forces._wall_forces_law
+    ref = law(model, walls, time, dt, particles, nbrs, hist, groups)
+    got = jax.jit(forces.wall_forces, static_argnums=(0, 7))(
+        model, walls, time, dt, particles, nbrs, hist, groups
+    )
+    assert int(jnp.sum(ref[3])) > 200  # touching sphere-wall pairs
+    assert float(jnp.min(ref[0].stack(axis=1))) < 0  # pushed from every side
+    np.testing.assert_array_equal(got[3], ref[3])
+    _assert_close(ref, got, TOL[dtype])
+
+
+@needs_kernel
+def test_wall_derivatives_are_the_jax_laws():
+    walls, particles, nbrs, hist, dt = _wall_case("float32", n=400)
+    model = MODELS[1]
+
+    def energy(fn, k_n, vel):
+        w = walls.__class__(**{**vars(walls), "material": walls.material.__class__(
+            **{**vars(walls.material), "k_n": walls.material.k_n * k_n})})  # fmt: skip
+        f, t, h, _, _ = fn(model, w, 0.01, dt, particles._replace(vel=vel), nbrs, hist)
+        return jnp.sum(f.z**2 + f.x * t.y) + jnp.sum(h.slip.y)
+
+    args = (jnp.float32(1.0), particles.vel)
+    grads = [jax.grad(lambda *a, fn=fn: energy(fn, *a), argnums=(0, 1))(*args)
+             for fn in (forces._wall_forces_law, forces.wall_forces)]  # fmt: skip
+    _assert_close(grads[0], grads[1], TOL["float32"])
+    tangent = (jnp.float32(1.0), jax.tree.map(jnp.ones_like, particles.vel))
+    jvps = [jax.jvp(lambda *a, fn=fn: energy(fn, *a), args, tangent)[1]
+            for fn in (forces._wall_forces_law, forces.wall_forces)]  # fmt: skip
+    _assert_close(jvps[0], jvps[1], TOL["float32"])
+
+
+@needs_kernel
+def test_wall_kernel_under_vmap():
+    walls, particles, nbrs, hist, dt = _wall_case("float32", n=400)
+    model = MODELS[0]
+    times = jnp.asarray([0.0, 0.004, 0.011], jnp.float32)
+    one = lambda t: forces.wall_forces(model, walls, t, dt, particles, nbrs, hist)  # noqa: E731
+    batched = jax.jit(jax.vmap(one))(times)
+    for i, t in enumerate(times):
+        for a, b in zip(jax.tree.leaves(batched), jax.tree.leaves(jax.jit(one)(t)), strict=True):
+            np.testing.assert_array_equal(a[i], b)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import functools
 import math
+import typing
 
 import jax
 import jax.numpy as jnp
@@ -273,3 +274,33 @@ def test_spheres_cannot_escape_closed_box(lid):
         assert not escaped.any()
     else:
         assert escaped.sum() >= 5, "without a lid, spheres heading up should leave"
+
+
+def test_a_sphere_behind_a_wall_or_an_empty_entry_feels_nothing():
+    """Out of reach, whatever the resolved onset's dashpot would say at x = 0."""
+    from jaxdem.engine import forces
+    from jaxdem.physics.contact import ContactHistory, ContactModel
+    from jaxdem.physics.vec import V3
+
+    mat = jd.Material(k_n=1e3, e_n=0.5, mu_s=0.5)
+    walls = jd.plane((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), mat)
+    col = lambda *rows: V3(*jnp.asarray(np.array(rows, np.float32).T))  # noqa: E731
+    # behind the floor by two radii, and a sphere touching it, both moving down fast
+    particles = forces.Particles(
+        col([0.0, 0.0, -0.002], [0.1, 0.0, 0.0009]), col([0.0] * 3, [0.0] * 3),
+        col([0.0, 0.0, -1.0], [0.0, 0.0, -1.0]), col([0.0] * 3, [0.0] * 3),
+        jnp.full(2, 0.001, jnp.float32), jnp.zeros(2, jnp.float32), jnp.ones(2, jnp.float32),
+    )  # fmt: skip
+
+    class Lists(typing.NamedTuple):
+        wall_p: jax.Array
+        wall_w: jax.Array
+
+    lists = Lists(jnp.asarray([0, 1, 2], jnp.int32), jnp.zeros(3, jnp.int32))  # 2: empty
+
+    hist = ContactHistory.zeros((3,), jnp.float32)
+    for fn in (forces._wall_forces_law, forces.wall_forces):
+        f, t, h, count, _ = fn(ContactModel(), walls, 0.0, 1e-4, particles, lists, hist)
+        assert float(f.z[0]) == 0.0 and float(f.z[1]) > 0  # only the touching one is pushed
+        assert int(count) == 1
+        np.testing.assert_array_equal(h.slip.x[::2], 0.0)

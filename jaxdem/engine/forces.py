@@ -249,13 +249,23 @@ def wall_forces(
     The wall is a neighbour of infinite mass and radius; the contact point is
     on the wall surface, so the lever arm is the centre's distance to it.
     ``groups`` as in :attr:`NeighborConfig.groups` (per-member tallies).
+    Evaluated by the compiled CPU kernel where it applies (as
+    :func:`pair_forces`), by the JAX law (:func:`_wall_forces_law`) elsewhere.
     """
-    wall_p, wall_w = nbrs.wall_p, nbrs.wall_w
-    n = particles.radius.shape[0]
     if walls.count == 0:
         zero = particles.pos * 0.0
         none = jnp.zeros((groups,) if groups > 1 else (), jnp.int32)
         return zero, zero, hist, none, none.astype(particles.radius.dtype)
+    if _kernel.walls_usable(walls, particles):
+        law = functools.partial(_wall_forces_law, model, groups=groups)
+        return _kernel.wall_forces(law, model, walls, time, dt, particles, nbrs, hist, groups)
+    return _wall_forces_law(model, walls, time, dt, particles, nbrs, hist, groups)
+
+
+def _wall_forces_law(model, walls, time, dt, particles, nbrs, hist, groups=1):
+    """The wall forces of :func:`wall_forces` as JAX arrays: the reference law."""
+    wall_p, wall_w = nbrs.wall_p, nbrs.wall_w
+    n = particles.radius.shape[0]
     valid = wall_p < n
     p = particles.take(jnp.minimum(wall_p, n - 1))
     rows = lambda a: V3.from_array(a[wall_w], axis=1)  # noqa: E731
@@ -269,7 +279,9 @@ def wall_forces(
     dist_hi = V.dot(p.pos - wall_pos, normal)
     dist_lo = V.dot(p.pos_lo, normal)
     dist = dist_hi + dist_lo
-    overlap = jnp.where(valid & (dist > -s), (s - dist_hi) + (p.radius_lo - dist_lo), 0.0)
+    # An empty entry, or a sphere wholly behind the wall, is out of reach (x = -s):
+    # at x = 0 the resolved onset's dashpot would act on it.
+    overlap = jnp.where(valid & (dist > -s), (s - dist_hi) + (p.radius_lo - dist_lo), -s)
     n_hat = -normal  # from particle to wall
     u = wall_vel - p.vel + V.cross(n_hat, w_p) * dist
     geom = ContactGeometry(

@@ -193,25 +193,112 @@ inline void store(E* p, S v) {
   std::memcpy(p, &v, sizeof(S));
 }
 
+// The contact parameters of a lane (a pair list's are one material; a wall list's
+// the material of each entry's wall), with the factors of the dashpots.
+template <typename S>
+struct Params {
+  S k_n, k_t, mu_s, mu_r, mu_t, beta, fac_n, fac_t;
+};
+
+// What contact.contact_law reads of a contact (contact.ContactGeometry).
+template <typename S>
+struct Geometry {
+  V<S> n_hat, u, w_rel, w_mean;
+  S x, arm_coef, r_eff, mass;
+};
+
+// contact.contact_law, kLanes contacts at a time: the force on p, its tangential
+// part, the moment, the history (carried in, then out, zero out of contact) and
+// whether x > 0 (the tally's contacts).
+template <typename E, bool kRolling, bool kTwisting, bool kCundall, typename S>
+inline auto law(const Options& o, const Params<S>& p, E dt, const Geometry<S>& g,
+                V<S>& slip, V<S>& roll, S& twist, V<S>& force, V<S>& f_t, V<S>& moment) {
+  const E inf = std::numeric_limits<E>::infinity();
+  const E dt_zone = o.onset == 0 ? dt : E(0);  // the plain law has no onset zone
+  const E floor = o.clip_attractive ? E(0) : -inf;  // the clip of the normal force
+  const E inv_dt = E(1) / dt;
+  const V<S> n_hat = g.n_hat;
+  const S x = g.x;
+  const auto in_contact = x > 0;
+  const S u_dot_n = dot(g.u, n_hat);
+  const V<S> u_t = g.u - n_hat * u_dot_n;
+  const S sqrt_km = vsqrt(p.k_n * g.mass);
+  const S c_n = p.fac_n * sqrt_km;
+  // onset "resolved": the dashpot weighted by the part of the step in contact
+  const auto zone = 2 * vabs(x) < vabs(u_dot_n) * dt_zone;
+  const S partial = c_n * (E(0.5) * u_dot_n + sign(u_dot_n) * x * inv_dt);
+  const S damping = zone ? partial : (in_contact ? c_n * u_dot_n : S{});
+  const auto touching = in_contact | zone;  // where the law acts
+  const S f_n_mag = vmax(p.k_n * vmax(x, S{}) - damping, splat<S>(floor));
+  const S spin_angle = dt * dot(g.w_mean, n_hat);
+  slip = tangent(carry(slip, n_hat, spin_angle) + u_t * splat<S>(dt), n_hat);
+  const S c_t = p.fac_t * sqrt_km;
+  const V<S> f_n = n_hat * (-f_n_mag);
+  const S f_n_abs = vabs(f_n_mag);
+  const S cap = p.mu_s * f_n_abs;
+  if (kCundall) {
+    f_t = slide(slip, p.k_t, u_t * c_t, cap);
+  } else {  // pkdgrav's reset rule
+    const V<S> trial = slip * p.k_t + u_t * c_t;
+    const auto over_cap = (safe_norm(trial) > cap) | (cap <= 0);
+    const S u_t_abs = safe_norm(u_t);
+    const V<S> sliding = u_t * safe_div(vmin(cap, c_t * u_t_abs), u_t_abs);
+    f_t = pick(over_cap, sliding, trial);
+    slip = pick(over_cap, slip * S{}, slip);
+  }
+  moment = f_t * S{};
+  const S br = p.beta * g.r_eff;
+  if (kRolling) {
+    const V<S> v_r = tangent(g.w_rel, n_hat) + cross(n_hat, u_t) * g.arm_coef;
+    roll = tangent(carry(roll, n_hat, spin_angle) + v_r * splat<S>(dt), n_hat);
+    const S k_r = p.k_n * br * br;
+    const S c_r = c_n * br * br;
+    moment = moment + slide(roll, k_r, v_r * c_r, p.mu_r * br * f_n_abs);
+  }
+  if (kTwisting) {
+    const S w_tw = dot(g.w_rel, n_hat);
+    twist = twist + w_tw * dt;
+    const S k_q = 2 * p.k_t * br * br;
+    const S c_q = 2 * c_t * br * br;
+    const S trial = k_q * twist + c_q * w_tw;
+    const S cap_q = p.mu_t * br * p.mu_s * f_n_abs;
+    const S m_q = vmin(vmax(trial, -cap_q), cap_q);
+    twist = vabs(trial) > cap_q ? safe_div(m_q - c_q * w_tw, k_q) : twist;
+    moment = moment + n_hat * m_q;
+  }
+  const V<S> zero = f_t * S{};
+  force = pick(touching, f_n + f_t, zero);
+  f_t = pick(touching, f_t, zero);
+  moment = pick(touching, moment, zero);
+  slip = pick(touching, slip, zero);
+  roll = pick(touching, roll, zero);
+  twist = touching ? twist : S{};
+  return in_contact;
+}
+
+// One material's parameters in every lane (the pair list's ``par``: k_n, e_n,
+// k_t, e_t, mu_s, mu_r, mu_t, beta, dt).
+template <typename S, typename E>
+inline Params<S> params(const E* par) {
+  const E k_n = par[0], e_n = par[1], k_t = par[2], e_t = par[3];
+  return {splat<S>(k_n),    splat<S>(k_t),    splat<S>(par[4]),
+          splat<S>(par[5]), splat<S>(par[6]), splat<S>(par[7]),
+          splat<S>(damping_factor(e_n)), splat<S>(damping_factor(e_t) * std::sqrt(k_t / k_n))};
+}
+
 // The law for the kBlock pairs of a block, kLanes at a time.
 template <typename E, bool kRolling, bool kTwisting, bool kCundall>
 void evaluate(const Options& o, const E* par, Block<E>& b) {
   using S = typename Lanes<E>::type;
-  const E k_n = par[0], e_n = par[1], k_t = par[2], e_t = par[3], mu_s = par[4],
-          mu_r = par[5], mu_t = par[6], beta = par[7], dt = par[8];
-  const E fac_n = damping_factor(e_n);
-  const E fac_t = damping_factor(e_t) * std::sqrt(k_t / k_n);
-  const E inv_dt = E(1) / dt;
-  // The options as numbers, so that nothing branches on them per pair:
-  // minimum image with ``over = inf`` and ``L = 0`` returns the separation itself;
+  const Params<S> prm = params<S>(par);
+  const E dt = par[8];
+  // minimum image with ``over = inf`` and ``L = 0`` returns the separation itself
   const E inf = std::numeric_limits<E>::infinity();
   E over[3], box[3];
   for (int c = 0; c < 3; ++c) {
     over[c] = o.periodic ? E(o.box[c]) : inf;
     box[c] = o.periodic ? E(o.box[c]) : E(0);
   }
-  const E dt_zone = o.onset == 0 ? dt : E(0);  // the plain law has no onset zone
-  const E floor = o.clip_attractive ? E(0) : -inf;  // the clip of the normal force
   auto vec = [](const E (*a)[kBlock], int j) {
     return V<S>{load<S>(&a[0][j]), load<S>(&a[1][j]), load<S>(&a[2][j])};
   };
@@ -242,77 +329,26 @@ void evaluate(const Options& o, const E* par, Block<E>& b) {
     const S s2 = sq.hi, s2_lo = sq.lo + 2 * s_sum * s_sum_lo;
     const S d = safe_sqrt(d2 + d2_lo);
     const S gap = ((s2 - d2) + (s2_lo - d2_lo)) / (s_sum + d);
-    const V<S> n_hat = (rho_hi + rho_lo) * safe_div(splat<S>(1), d);
-    const S x = vmin(gap, load<S>(&b.reach[j]));  // 0 for empty entries (gap = s > 0)
+    Geometry<S> g;
+    g.n_hat = (rho_hi + rho_lo) * safe_div(splat<S>(1), d);
+    g.x = vmin(gap, load<S>(&b.reach[j]));  // 0 for empty entries (gap = s > 0)
     const S l_lo = safe_div(s_lo * s_lo - s_hi * s_hi + d * d, 2 * d);
     const S l_hi = d - l_lo;
-    const V<S> u = dv + cross(n_hat, w_hi) * l_hi + cross(n_hat, w_lo) * l_lo;
-    const V<S> w_rel = w_hi - w_lo;
-    const V<S> w_mean = (w_lo + w_hi) * splat<S>(0.5);
-    const S r_eff = s_lo * s_hi / (s_lo + s_hi);
+    g.u = dv + cross(g.n_hat, w_hi) * l_hi + cross(g.n_hat, w_lo) * l_lo;
+    g.w_rel = w_hi - w_lo;
+    g.w_mean = (w_lo + w_hi) * splat<S>(0.5);
+    g.arm_coef = safe_div(l_lo - l_hi, 2 * l_lo * l_hi);
+    g.r_eff = s_lo * s_hi / (s_lo + s_hi);
     const S ma = load<S>(&b.ma[j]), mb = load<S>(&b.mb[j]);
-    const S m_red = ma * mb / (ma + mb);
+    g.mass = ma * mb / (ma + mb);
 
-    // contact.contact_law
-    const auto in_contact = x > 0;
-    const S u_dot_n = dot(u, n_hat);
-    const V<S> u_t = u - n_hat * u_dot_n;
-    const S sqrt_km = vsqrt(k_n * m_red);
-    const S c_n = fac_n * sqrt_km;
-    // onset "resolved": the dashpot weighted by the part of the step in contact
-    const auto zone = 2 * vabs(x) < vabs(u_dot_n) * dt_zone;
-    const S partial = c_n * (E(0.5) * u_dot_n + sign(u_dot_n) * x * inv_dt);
-    const S damping = zone ? partial : (in_contact ? c_n * u_dot_n : S{});
-    const auto touching = in_contact | zone;  // where the law acts
-    const S f_n_mag = vmax(k_n * vmax(x, S{}) - damping, splat<S>(floor));
-    const S spin_angle = dt * dot(w_mean, n_hat);
-    V<S> slip = tangent(carry(vec(b.hist, j), n_hat, spin_angle) + u_t * splat<S>(dt), n_hat);
-    const S c_t = fac_t * sqrt_km;
-    const V<S> f_n = n_hat * (-f_n_mag);
-    const S f_n_abs = vabs(f_n_mag);
-    const S cap = mu_s * f_n_abs;
-    V<S> f_t;
-    if (kCundall) {
-      f_t = slide(slip, splat<S>(k_t), u_t * c_t, cap);
-    } else {  // pkdgrav's reset rule
-      const V<S> trial = slip * splat<S>(k_t) + u_t * c_t;
-      const auto over_cap = (safe_norm(trial) > cap) | (cap <= 0);
-      const S u_t_abs = safe_norm(u_t);
-      const V<S> sliding = u_t * safe_div(vmin(cap, c_t * u_t_abs), u_t_abs);
-      f_t = pick(over_cap, sliding, trial);
-      slip = pick(over_cap, slip * S{}, slip);
-    }
-    V<S> moment = f_t * S{};
+    V<S> slip = vec(b.hist, j);
     V<S> roll{load<S>(&b.hist[3][j]), load<S>(&b.hist[4][j]), load<S>(&b.hist[5][j])};
     S twist = load<S>(&b.hist[6][j]);
-    const S br = beta * r_eff;
-    if (kRolling) {
-      const S arm_coef = safe_div(l_lo - l_hi, 2 * l_lo * l_hi);
-      const V<S> v_r = tangent(w_rel, n_hat) + cross(n_hat, u_t) * arm_coef;
-      roll = tangent(carry(roll, n_hat, spin_angle) + v_r * splat<S>(dt), n_hat);
-      const S k_r = k_n * br * br;
-      const S c_r = c_n * br * br;
-      moment = moment + slide(roll, k_r, v_r * c_r, mu_r * br * f_n_abs);
-    }
-    if (kTwisting) {
-      const S w_tw = dot(w_rel, n_hat);
-      twist = twist + w_tw * dt;
-      const S k_q = 2 * k_t * br * br;
-      const S c_q = 2 * c_t * br * br;
-      const S trial = k_q * twist + c_q * w_tw;
-      const S cap_q = mu_t * br * mu_s * f_n_abs;
-      const S m_q = vmin(vmax(trial, -cap_q), cap_q);
-      twist = vabs(trial) > cap_q ? safe_div(m_q - c_q * w_tw, k_q) : twist;
-      moment = moment + n_hat * m_q;
-    }
-    const V<S> zero = f_t * S{};
-    const V<S> force = pick(touching, f_n + f_t, zero);
-    f_t = pick(touching, f_t, zero);
-    moment = pick(touching, moment, zero);
-    slip = pick(touching, slip, zero);
-    roll = pick(touching, roll, zero);
-    twist = touching ? twist : S{};
-    const V<S> lever = cross(n_hat, f_t);
+    V<S> force, f_t, moment;
+    const auto in_contact = law<E, kRolling, kTwisting, kCundall>(o, prm, dt, g, slip, roll,
+                                                                  twist, force, f_t, moment);
+    const V<S> lever = cross(g.n_hat, f_t);
     const V<S> t_lo = lever * l_lo + moment, t_hi = lever * l_hi - moment;
     const V<S> outs[] = {force, t_lo, t_hi, slip, roll};
     E(*const rows[])[kBlock] = {b.f, b.t_lo, b.t_hi, b.hist, b.hist + 3};
@@ -324,7 +360,7 @@ void evaluate(const Options& o, const E* par, Block<E>& b) {
     store(&b.hist[6][j], twist);
     // forces._tally: pairs with x > 0, and their overlap / smaller radius
     store(&b.touch[j], in_contact ? splat<S>(1) : S{});
-    store(&b.ratio[j], x / vmin(s_lo, s_hi));
+    store(&b.ratio[j], g.x / vmin(s_lo, s_hi));
   }
 }
 
@@ -589,6 +625,207 @@ ffi::Error Run(const Options& o, ffi::ThreadPool pool, ffi::RemainingArgs args,
   return ffi::Error::Success();
 }
 
+// The particle-wall list (forces.wall_forces): a wall is a neighbour of infinite
+// mass and radius with its own material; the contact point is on the wall.
+template <typename E>
+struct WallBlock {
+  alignas(64) E p[3][kBlock], l[3][kBlock], v[3][kBlock], w[3][kBlock];
+  alignas(64) E wp[3][kBlock], wv[3][kBlock], nrm[3][kBlock];
+  alignas(64) E r[kBlock], rl[kBlock], m[kBlock], valid[kBlock];
+  alignas(64) E prm[8][kBlock];  // k_n, k_t, mu_s, mu_r, mu_t, beta, fac_n, fac_t
+  alignas(64) E hist[7][kBlock];
+  alignas(64) E f[3][kBlock], t[3][kBlock], ratio[kBlock], touch[kBlock];
+};
+
+template <typename E, bool kRolling, bool kTwisting, bool kCundall>
+void evaluate_walls(const Options& o, E dt, WallBlock<E>& b) {
+  using S = typename Lanes<E>::type;
+  auto vec = [](const E (*a)[kBlock], int j) {
+    return V<S>{load<S>(&a[0][j]), load<S>(&a[1][j]), load<S>(&a[2][j])};
+  };
+  for (int j = 0; j < kBlock; j += kLanes) {
+    const V<S> pos = vec(b.p, j), nrm = vec(b.nrm, j), w_p = vec(b.w, j);
+    const S s = load<S>(&b.r[j]), s_lo = load<S>(&b.rl[j]);
+    // centre to plane as a pair; s - dist_hi is exact near contact (Sterbenz)
+    const S dist_hi = dot(pos - vec(b.wp, j), nrm);
+    const S dist_lo = dot(vec(b.l, j), nrm);
+    const S dist = dist_hi + dist_lo;
+    const auto valid = (load<S>(&b.valid[j]) > 0) & (dist > -s);
+    Geometry<S> g;
+    g.x = valid ? (s - dist_hi) + (s_lo - dist_lo) : -s;  // out of reach
+    g.n_hat = nrm * splat<S>(-1);
+    g.u = (vec(b.wv, j) - vec(b.v, j)) + cross(g.n_hat, w_p) * dist;
+    g.w_rel = w_p * splat<S>(-1);
+    g.w_mean = w_p * splat<S>(0.5);
+    g.arm_coef = safe_div(splat<S>(-1), 2 * dist);
+    g.r_eff = s;
+    g.mass = load<S>(&b.m[j]);
+    const Params<S> prm{load<S>(&b.prm[0][j]), load<S>(&b.prm[1][j]), load<S>(&b.prm[2][j]),
+                        load<S>(&b.prm[3][j]), load<S>(&b.prm[4][j]), load<S>(&b.prm[5][j]),
+                        load<S>(&b.prm[6][j]), load<S>(&b.prm[7][j])};
+    V<S> slip = vec(b.hist, j);
+    V<S> roll{load<S>(&b.hist[3][j]), load<S>(&b.hist[4][j]), load<S>(&b.hist[5][j])};
+    S twist = load<S>(&b.hist[6][j]);
+    V<S> force, f_t, moment;
+    const auto in_contact = law<E, kRolling, kTwisting, kCundall>(o, prm, dt, g, slip, roll,
+                                                                  twist, force, f_t, moment);
+    const V<S> torque = cross(g.n_hat, f_t) * dist + moment;
+    const V<S> outs[] = {force, torque, slip, roll};
+    E(*const rows[])[kBlock] = {b.f, b.t, b.hist, b.hist + 3};
+    for (int k = 0; k < 4; ++k) {
+      store(&rows[k][0][j], outs[k].x);
+      store(&rows[k][1][j], outs[k].y);
+      store(&rows[k][2][j], outs[k].z);
+    }
+    store(&b.hist[6][j], twist);
+    store(&b.touch[j], in_contact ? splat<S>(1) : S{});
+    store(&b.ratio[j], g.x / s);
+  }
+}
+
+// One member's wall list: operands as in WallForces, results zeroed and summed.
+template <typename E>
+struct WallMember {
+  int64_t n, q, w;
+  const E *pos, *pos_lo, *vel, *spin, *radius, *radius_lo, *mass;
+  const int32_t *wall_p, *wall_w;
+  const E* hist[7];
+  const E *wall_pos, *wall_vel, *normal, *material;
+  E dt;
+  E* ft[6];
+  E* out_hist[7];
+  int32_t* count;
+  E* worst;
+};
+
+template <typename E, bool kRolling, bool kTwisting, bool kCundall>
+void walls(const Options& o, const WallMember<E>& x) {
+  const int64_t n = x.n, groups = o.groups, block = n / groups;
+  for (int k = 0; k < 6; ++k) std::memset(x.ft[k], 0, sizeof(E) * n);
+  std::fill(x.count, x.count + groups, 0);
+  std::fill(x.worst, x.worst + groups, E(0));
+  // per wall: its material and the factors of its dashpots (material.damping_factor)
+  std::vector<E> table(8 * x.w);
+  for (int64_t k = 0; k < x.w; ++k) {
+    const E* mt = x.material + 8 * k;  // k_n, e_n, k_t, e_t, mu_s, mu_r, mu_t, beta
+    const E row[8] = {mt[0], mt[2], mt[4], mt[5], mt[6], mt[7], damping_factor(mt[1]),
+                      damping_factor(mt[3]) * std::sqrt(mt[2] / mt[0])};
+    std::copy(row, row + 8, table.begin() + 8 * k);
+  }
+  static thread_local WallBlock<E> b;
+  for (int64_t q0 = 0; q0 < x.q; q0 += kBlock) {
+    const int m = static_cast<int>(std::min<int64_t>(kBlock, x.q - q0));
+    int listed = 0;  // a block of empty entries (the list's unused tail): out of reach
+    for (int j = 0; j < m; ++j) listed |= x.wall_p[q0 + j] < n;
+    if (!listed) {
+      for (int k = 0; k < 7; ++k) std::memset(x.out_hist[k] + q0, 0, sizeof(E) * m);
+      continue;
+    }
+    for (int j = 0; j < kBlock; ++j) {  // past the end: empty entries
+      const int64_t id = j < m ? x.wall_p[q0 + j] : n;
+      const int64_t i = std::min(id, n - 1);
+      const int64_t k = std::clamp<int64_t>(j < m ? x.wall_w[q0 + j] : 0, 0, x.w - 1);
+      b.valid[j] = id < n ? E(1) : E(0);
+      for (int c = 0; c < 3; ++c) {
+        b.p[c][j] = x.pos[3 * i + c];
+        b.l[c][j] = x.pos_lo[3 * i + c];
+        b.v[c][j] = x.vel[3 * i + c];
+        b.w[c][j] = x.spin[3 * i + c];
+        b.wp[c][j] = x.wall_pos[3 * k + c];
+        b.wv[c][j] = x.wall_vel[3 * k + c];
+        b.nrm[c][j] = x.normal[3 * k + c];
+      }
+      b.r[j] = x.radius[i];
+      b.rl[j] = x.radius_lo[i];
+      b.m[j] = x.mass[i];
+      for (int c = 0; c < 8; ++c) b.prm[c][j] = table[8 * k + c];
+    }
+    for (int k = 0; k < 7; ++k) {
+      std::memcpy(b.hist[k], x.hist[k] + q0, sizeof(E) * m);
+      std::memset(b.hist[k] + m, 0, sizeof(E) * (kBlock - m));
+    }
+    evaluate_walls<E, kRolling, kTwisting, kCundall>(o, x.dt, b);
+    for (int k = 0; k < 7; ++k) std::memcpy(x.out_hist[k] + q0, b.hist[k], sizeof(E) * m);
+    for (int j = 0; j < m; ++j) {
+      const int64_t id = x.wall_p[q0 + j];
+      if (id < 0 || id >= n) continue;  // segment sums drop out-of-range entries
+      for (int c = 0; c < 3; ++c) {
+        x.ft[c][id] += b.f[c][j];
+        x.ft[3 + c][id] += b.t[c][j];
+      }
+      if (b.touch[j] > 0) {
+        const int64_t g = groups == 1 ? 0 : id / block;
+        x.count[g] += 1;
+        x.worst[g] = nan_max(x.worst[g], b.ratio[j]);
+      }
+    }
+  }
+}
+
+template <typename E>
+ffi::Error RunWalls(const Options& o, ffi::RemainingArgs args, ffi::RemainingRets rets) {
+  auto in = [&](size_t i) { return args.get<ffi::AnyBuffer>(i).value(); };
+  auto out = [&](size_t i) { return rets.get<ffi::AnyBuffer>(i).value(); };
+  const auto radius_dims = in(4).dimensions();
+  const bool batched = radius_dims.size() == 2;  // vmap_method="broadcast_all"
+  const int64_t batch = batched ? radius_dims[0] : 1;
+  const int64_t n = radius_dims[radius_dims.size() - 1];
+  const int64_t q = in(7).element_count() / batch;
+  const int64_t w = in(16).element_count() / batch / 3;
+  const int64_t groups = o.groups;
+  using Fn = void (*)(const Options&, const WallMember<E>&);
+  static constexpr Fn variants[8] = {
+      walls<E, false, false, false>, walls<E, false, false, true>,
+      walls<E, false, true, false>,  walls<E, false, true, true>,
+      walls<E, true, false, false>,  walls<E, true, false, true>,
+      walls<E, true, true, false>,   walls<E, true, true, true>};
+  const Fn run = variants[4 * o.rolling + 2 * o.twisting + (o.friction == 0)];
+  for (int64_t b = 0; b < batch; ++b) {
+    WallMember<E> x;
+    x.n = n, x.q = q, x.w = w;
+    x.pos = data<E>(in(0)) + b * 3 * n;
+    x.pos_lo = data<E>(in(1)) + b * 3 * n;
+    x.vel = data<E>(in(2)) + b * 3 * n;
+    x.spin = data<E>(in(3)) + b * 3 * n;
+    x.radius = data<E>(in(4)) + b * n;
+    x.radius_lo = data<E>(in(5)) + b * n;
+    x.mass = data<E>(in(6)) + b * n;
+    x.wall_p = data<int32_t>(in(7)) + b * q;
+    x.wall_w = data<int32_t>(in(8)) + b * q;
+    for (int k = 0; k < 7; ++k) x.hist[k] = data<E>(in(9 + k)) + b * q;
+    x.wall_pos = data<E>(in(16)) + b * 3 * w;
+    x.wall_vel = data<E>(in(17)) + b * 3 * w;
+    x.normal = data<E>(in(18)) + b * 3 * w;
+    x.material = data<E>(in(19)) + b * 8 * w;
+    x.dt = data<E>(in(20))[b];
+    for (int k = 0; k < 6; ++k) x.ft[k] = data<E>(*out(k)) + b * n;
+    for (int k = 0; k < 7; ++k) x.out_hist[k] = data<E>(*out(6 + k)) + b * q;
+    x.count = data<int32_t>(*out(13)) + b * groups;
+    x.worst = data<E>(*out(14)) + b * groups;
+    run(o, x);
+  }
+  return ffi::Error::Success();
+}
+
+ffi::Error WallForces(ffi::RemainingArgs args, ffi::RemainingRets rets, int32_t friction,
+                      int32_t onset, bool rolling, bool twisting, bool clip_attractive,
+                      int64_t groups) {
+  if (args.size() != 21 || rets.size() != 15) {
+    return ffi::Error::InvalidArgument("jaxdem wall kernel: expected 21 operands and 15 results");
+  }
+  Options o{friction, onset, rolling, twisting, clip_attractive, groups, false, {0, 0, 0}};
+  auto pos = args.get<ffi::AnyBuffer>(0);
+  if (!pos.has_value()) return pos.error();
+  switch (pos->element_type()) {
+    case ffi::DataType::F32:
+      return RunWalls<float>(o, args, rets);
+    case ffi::DataType::F64:
+      return RunWalls<double>(o, args, rets);
+    default:
+      return ffi::Error::InvalidArgument("jaxdem wall kernel: float32 or float64 only");
+  }
+}
+
 ffi::Error PairForces(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::RemainingRets rets,
                       int32_t friction,
                       int32_t onset, bool rolling, bool twisting, bool clip_attractive,
@@ -627,3 +864,14 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemPairForces, PairForces,
                                   .Attr<double>("box_x")
                                   .Attr<double>("box_y")
                                   .Attr<double>("box_z"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemWallForces, WallForces,
+                              ffi::Ffi::Bind()
+                                  .RemainingArgs()
+                                  .RemainingRets()
+                                  .Attr<int32_t>("friction")
+                                  .Attr<int32_t>("onset")
+                                  .Attr<bool>("rolling")
+                                  .Attr<bool>("twisting")
+                                  .Attr<bool>("clip_attractive")
+                                  .Attr<int64_t>("groups"));

@@ -32,14 +32,16 @@ import numpy as np
 
 from . import _ffi
 
-__all__ = ["built", "enabled", "usable", "pair_forces"]
+__all__ = ["built", "enabled", "usable", "walls_usable", "pair_forces", "wall_forces"]
 
-_TARGET = "jaxdem_pair_forces"
+_TARGET, _WALLS = "jaxdem_pair_forces", "jaxdem_wall_forces"
 
 
 def built() -> bool:
     """Whether the kernel was built at install time and registered with XLA."""
-    return _ffi.register("_pair_kernel", (("JaxdemPairForces", _TARGET),))
+    return _ffi.register(
+        "_pair_kernel", (("JaxdemPairForces", _TARGET), ("JaxdemWallForces", _WALLS))
+    )
 
 
 def enabled() -> bool:
@@ -127,3 +129,68 @@ def pair_forces(reference, model, cfg, mat, dt, particles, nbrs, hist):
         return _call(model, cfg, mat, dt, particles, nbrs.lo, nbrs.hi, hist)
 
     return _ffi.with_reference_jvp(kernel, reference, mat, dt, particles, nbrs, hist)
+
+
+def walls_usable(walls, particles) -> bool:
+    """Whether the kernel covers this wall list: :func:`enabled`, one dtype, per-wall materials."""
+    dtype = particles.radius.dtype
+    arrays = (walls.point, walls.normal, walls.amplitude, walls.omega, walls.phase)
+    return (
+        enabled()
+        and dtype in (jnp.float32, jnp.float64)
+        and particles.radius.ndim == 1
+        and walls.count > 0
+        and all(a.dtype == dtype for a in arrays)
+        and all(jnp.shape(leaf) == (walls.count,) for leaf in jax.tree.leaves(walls.material))
+    )
+
+
+def _wall_call(model, groups, wall_rows, dt, particles, wall_p, wall_w, hist):
+    """One ``ffi_call`` for the wall list: the results of ``forces.wall_forces``."""
+    dtype = particles.radius.dtype
+    n, q = particles.radius.shape[0], wall_p.shape[0]
+    rows = lambda v: v.stack(axis=1)  # noqa: E731
+    wall_pos, wall_vel, normal, material = wall_rows
+    operands = (
+        rows(particles.pos), rows(particles.pos_lo), rows(particles.vel), rows(particles.spin),
+        particles.radius, particles.radius_lo, particles.mass,
+        wall_p.astype(jnp.int32), wall_w.astype(jnp.int32),
+        hist.slip.x, hist.slip.y, hist.slip.z, hist.roll.x, hist.roll.y, hist.roll.z, hist.twist,
+        wall_pos, wall_vel, normal, material, jnp.asarray(dt, dtype),
+    )  # fmt: skip
+    tally = (groups,) if groups > 1 else ()
+    shapes = (
+        [jax.ShapeDtypeStruct((n,), dtype)] * 6
+        + [jax.ShapeDtypeStruct((q,), dtype)] * 7
+        + [jax.ShapeDtypeStruct(tally, jnp.int32), jax.ShapeDtypeStruct(tally, dtype)]
+    )
+    out = jax.ffi.ffi_call(_WALLS, shapes, vmap_method="broadcast_all")(
+        *operands,
+        friction=np.int32(0 if model.friction == "cundall" else 1),
+        onset=np.int32(0 if model.onset == "resolved" else 1),
+        rolling=bool(model.rolling),
+        twisting=bool(model.twisting),
+        clip_attractive=bool(model.clip_attractive),
+        groups=np.int64(groups),
+    )
+    V3 = type(particles.pos)
+    new_hist = type(hist)(V3(*out[6:9]), V3(*out[9:12]), out[12])
+    return V3(*out[0:3]), V3(*out[3:6]), new_hist, out[13], out[14]
+
+
+def wall_forces(reference, model, walls, time, dt, particles, nbrs, hist, groups):
+    """``reference(walls, time, dt, particles, nbrs, hist)`` evaluated by the kernel.
+
+    ``reference`` is ``forces.wall_forces`` with ``model`` and ``groups``
+    bound; it gives the derivatives. The walls' positions and velocities at
+    ``time`` are computed here (JAX) and read by the kernel as ``(W, 3)`` rows.
+    """
+
+    def kernel(walls, time, dt, particles, nbrs, hist):
+        m = walls.material
+        table = jnp.stack([m.k_n, m.e_n, m.k_t, m.e_t, m.mu_s, m.mu_r, m.mu_t, m.beta], axis=1)
+        wall_rows = (walls.position(time), walls.velocity(time), walls.normal, table)
+        wall_rows = tuple(jnp.asarray(a, particles.radius.dtype) for a in wall_rows)
+        return _wall_call(model, groups, wall_rows, dt, particles, nbrs.wall_p, nbrs.wall_w, hist)
+
+    return _ffi.with_reference_jvp(kernel, reference, walls, time, dt, particles, nbrs, hist)
