@@ -244,7 +244,7 @@ class _WallLists(NamedTuple):  # what the wall forces read of a NeighborList
     wall_w: jax.Array
 
 
-def _wall_case(dtype, n=3000, box=0.1):
+def _wall_case(dtype, n=3000, box=0.1, reach=0.002):
     """The spheres of :func:`_case` in a closed box that oscillates up and down, every
     sphere listed with every wall it is near (some through it), empty entries last."""
     particles, _, _, mat, dt = _case(dtype, n=n, box=box)
@@ -259,7 +259,7 @@ def _wall_case(dtype, n=3000, box=0.1):
     dist = (pos @ np.asarray(walls.normal, np.float64).T) - np.sum(
         np.asarray(walls.point) * np.asarray(walls.normal), axis=1
     )
-    p, w = np.nonzero(dist < r[:, None] + 0.002)
+    p, w = np.nonzero(dist < r[:, None] + reach)
     pad = 70
     wall_p = np.concatenate([p, np.full(pad, n)]).astype(np.int32)
     wall_w = np.concatenate([w, np.zeros(pad)]).astype(np.int32)
@@ -281,7 +281,9 @@ def _wall_case(dtype, n=3000, box=0.1):
 @pytest.mark.parametrize("groups", [1, 3])
 def test_wall_kernel_matches_the_jax_law(dtype, model, groups):
     dtype = str(jnp.dtype(dtype))
-    walls, particles, nbrs, hist, dt = _wall_case(dtype)
+    # listed far from the walls too: enough entries for the kernel's two halves
+    walls, particles, nbrs, hist, dt = _wall_case(dtype, reach=0.02)
+    assert int(jnp.sum(nbrs.wall_p < particles.radius.shape[0])) > 4096
     time = jnp.asarray(0.013, dtype)
     assert pair_kernel.walls_usable(walls, particles)
     law = forces._wall_forces_law

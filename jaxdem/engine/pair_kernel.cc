@@ -1,5 +1,6 @@
-// The pair contact forces of jaxdem/engine/forces.py (``pair_forces``) as one
-// loop over the pair list, registered with XLA through its FFI (jax.ffi).
+// The contact forces of jaxdem/engine/forces.py (``pair_forces`` and
+// ``wall_forces``) as one loop over the pair list and one over the
+// particle-wall list, registered with XLA through its FFI (jax.ffi).
 //
 // The same arithmetic as the JAX law (jaxdem/physics/contact.py, the pair
 // geometry of jaxdem/engine/forces.py and the float pairs of
@@ -699,11 +700,9 @@ struct WallMember {
 };
 
 template <typename E, bool kRolling, bool kTwisting, bool kCundall>
-void walls(const Options& o, const WallMember<E>& x) {
+void walls(const Options& o, const WallMember<E>& x, int64_t q_begin, int64_t q_end,
+           E* const* ft, int32_t* count, E* worst) {
   const int64_t n = x.n, groups = o.groups, block = n / groups;
-  for (int k = 0; k < 6; ++k) std::memset(x.ft[k], 0, sizeof(E) * n);
-  std::fill(x.count, x.count + groups, 0);
-  std::fill(x.worst, x.worst + groups, E(0));
   // per wall: its material and the factors of its dashpots (material.damping_factor)
   std::vector<E> table(8 * x.w);
   for (int64_t k = 0; k < x.w; ++k) {
@@ -713,8 +712,8 @@ void walls(const Options& o, const WallMember<E>& x) {
     std::copy(row, row + 8, table.begin() + 8 * k);
   }
   static thread_local WallBlock<E> b;
-  for (int64_t q0 = 0; q0 < x.q; q0 += kBlock) {
-    const int m = static_cast<int>(std::min<int64_t>(kBlock, x.q - q0));
+  for (int64_t q0 = q_begin; q0 < q_end; q0 += kBlock) {
+    const int m = static_cast<int>(std::min<int64_t>(kBlock, q_end - q0));
     int listed = 0;  // a block of empty entries (the list's unused tail): out of reach
     for (int j = 0; j < m; ++j) listed |= x.wall_p[q0 + j] < n;
     if (!listed) {
@@ -750,20 +749,65 @@ void walls(const Options& o, const WallMember<E>& x) {
       const int64_t id = x.wall_p[q0 + j];
       if (id < 0 || id >= n) continue;  // segment sums drop out-of-range entries
       for (int c = 0; c < 3; ++c) {
-        x.ft[c][id] += b.f[c][j];
-        x.ft[3 + c][id] += b.t[c][j];
+        ft[c][id] += b.f[c][j];
+        ft[3 + c][id] += b.t[c][j];
       }
       if (b.touch[j] > 0) {
         const int64_t g = groups == 1 ? 0 : id / block;
-        x.count[g] += 1;
-        x.worst[g] = nan_max(x.worst[g], b.ratio[j]);
+        count[g] += 1;
+        worst[g] = nan_max(worst[g], b.ratio[j]);
       }
     }
   }
 }
 
 template <typename E>
-ffi::Error RunWalls(const Options& o, ffi::RemainingArgs args, ffi::RemainingRets rets) {
+using WallsFn = void (*)(const Options&, const WallMember<E>&, int64_t, int64_t, E* const*,
+                         int32_t*, E*);
+
+// A member's wall list, in two halves on two threads (or one) from kThreadedPairs
+// listed entries, as ``member`` does for a pair list: the same bits either way.
+template <typename E>
+void wall_member(const Options& o, WallsFn<E> run, const WallMember<E>& x,
+                 ffi::ThreadPool* pool) {
+  const int64_t n = x.n, groups = o.groups;
+  for (int k = 0; k < 6; ++k) std::memset(x.ft[k], 0, sizeof(E) * n);
+  std::fill(x.count, x.count + groups, 0);
+  std::fill(x.worst, x.worst + groups, E(0));
+  int64_t listed = x.q;
+  while (listed > 0 && x.wall_p[listed - 1] >= n) --listed;
+  if (listed < kThreadedPairs) {
+    run(o, x, 0, x.q, x.ft, x.count, x.worst);
+    return;
+  }
+  const int64_t split = std::min(x.q, (listed / 2 + kBlock - 1) / kBlock * kBlock);
+  auto half = std::make_shared<Half<E>>(n, groups);
+  const WallMember<E> xx = x;
+  auto first = [&o, run, &xx, split]() { run(o, xx, 0, split, xx.ft, xx.count, xx.worst); };
+  std::function<void()> second = [o, run, xx, split, half, n]() {
+    E* hft[6];
+    for (int k = 0; k < 6; ++k) hft[k] = half->ft.data() + k * n;
+    run(o, xx, split, xx.q, hft, half->count.data(), half->worst.data());
+  };
+  if (pool != nullptr) {
+    share<std::function<void()>>(*pool, first, second);
+  } else {
+    first();
+    second();
+  }
+  for (int k = 0; k < 6; ++k) {
+    const E* h = half->ft.data() + k * n;
+    for (int64_t i = 0; i < n; ++i) x.ft[k][i] += h[i];
+  }
+  for (int64_t k = 0; k < groups; ++k) {
+    x.count[k] += half->count[k];
+    x.worst[k] = nan_max(x.worst[k], half->worst[k]);
+  }
+}
+
+template <typename E>
+ffi::Error RunWalls(const Options& o, ffi::ThreadPool pool, ffi::RemainingArgs args,
+                    ffi::RemainingRets rets) {
   auto in = [&](size_t i) { return args.get<ffi::AnyBuffer>(i).value(); };
   auto out = [&](size_t i) { return rets.get<ffi::AnyBuffer>(i).value(); };
   const auto radius_dims = in(4).dimensions();
@@ -773,15 +817,16 @@ ffi::Error RunWalls(const Options& o, ffi::RemainingArgs args, ffi::RemainingRet
   const int64_t q = in(7).element_count() / batch;
   const int64_t w = in(16).element_count() / batch / 3;
   const int64_t groups = o.groups;
-  using Fn = void (*)(const Options&, const WallMember<E>&);
+  using Fn = WallsFn<E>;
   static constexpr Fn variants[8] = {
       walls<E, false, false, false>, walls<E, false, false, true>,
       walls<E, false, true, false>,  walls<E, false, true, true>,
       walls<E, true, false, false>,  walls<E, true, false, true>,
       walls<E, true, true, false>,   walls<E, true, true, true>};
   const Fn run = variants[4 * o.rolling + 2 * o.twisting + (o.friction == 0)];
+  std::vector<WallMember<E>> members(batch);
   for (int64_t b = 0; b < batch; ++b) {
-    WallMember<E> x;
+    WallMember<E>& x = members[b];
     x.n = n, x.q = q, x.w = w;
     x.pos = data<E>(in(0)) + b * 3 * n;
     x.pos_lo = data<E>(in(1)) + b * 3 * n;
@@ -802,12 +847,26 @@ ffi::Error RunWalls(const Options& o, ffi::RemainingArgs args, ffi::RemainingRet
     for (int k = 0; k < 7; ++k) x.out_hist[k] = data<E>(*out(6 + k)) + b * q;
     x.count = data<int32_t>(*out(13)) + b * groups;
     x.worst = data<E>(*out(14)) + b * groups;
-    run(o, x);
   }
+  if (batch == 1) {
+    wall_member<E>(o, run, members[0], &pool);
+    return ffi::Error::Success();
+  }
+  // a batch: the members shared between two threads, as the pair lists' are
+  const int64_t mid = (batch + 1) / 2;
+  std::function<void()> mine = [&o, run, &members, mid]() {
+    for (int64_t b = 0; b < mid; ++b) wall_member<E>(o, run, members[b], nullptr);
+  };
+  auto shared = std::make_shared<std::vector<WallMember<E>>>(members);
+  std::function<void()> theirs = [o, run, shared, mid]() {
+    for (size_t b = mid; b < shared->size(); ++b) wall_member<E>(o, run, (*shared)[b], nullptr);
+  };
+  share<std::function<void()>>(pool, mine, theirs);
   return ffi::Error::Success();
 }
 
-ffi::Error WallForces(ffi::RemainingArgs args, ffi::RemainingRets rets, int32_t friction,
+ffi::Error WallForces(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::RemainingRets rets,
+                      int32_t friction,
                       int32_t onset, bool rolling, bool twisting, bool clip_attractive,
                       int64_t groups) {
   if (args.size() != 21 || rets.size() != 15) {
@@ -818,9 +877,9 @@ ffi::Error WallForces(ffi::RemainingArgs args, ffi::RemainingRets rets, int32_t 
   if (!pos.has_value()) return pos.error();
   switch (pos->element_type()) {
     case ffi::DataType::F32:
-      return RunWalls<float>(o, args, rets);
+      return RunWalls<float>(o, pool, args, rets);
     case ffi::DataType::F64:
-      return RunWalls<double>(o, args, rets);
+      return RunWalls<double>(o, pool, args, rets);
     default:
       return ffi::Error::InvalidArgument("jaxdem wall kernel: float32 or float64 only");
   }
@@ -867,6 +926,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemPairForces, PairForces,
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemWallForces, WallForces,
                               ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
                                   .RemainingArgs()
                                   .RemainingRets()
                                   .Attr<int32_t>("friction")

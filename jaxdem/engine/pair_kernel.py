@@ -1,27 +1,30 @@
-"""The pair contact forces as a compiled CPU kernel (``pair_kernel.cc``) behind ``jax.ffi``.
+"""The contact forces as a compiled CPU kernel (``pair_kernel.cc``) behind ``jax.ffi``.
 
 On XLA's CPU backend the contact law, written as elementwise arrays over the
-pair list (``forces.pair_forces``), runs as a dozen fused loops whose stages
-are written to memory and read back, then scattered into per-particle sums.
-``pair_kernel.cc`` evaluates the same arithmetic pair by pair and accumulates
-as it goes. It is used in the forward pass on the CPU when it was built; the
-JAX law remains:
+pair list (``forces.pair_forces``) and the particle-wall list
+(``forces.wall_forces``), runs as a dozen fused loops whose stages are written
+to memory and read back, then scattered into per-particle sums.
+``pair_kernel.cc`` evaluates the same arithmetic contact by contact (the law
+written once, for pairs and walls) and accumulates as it goes. It is used in
+the forward pass on the CPU when it was built; the JAX law remains:
 
 - the reference: ``tests/test_pair_kernel.py`` checks the two agree to
-  round-off, in float32 and float64, for every contact model;
+  round-off, in float32 and float64, for every contact model, pairs and walls;
 - the law on every other backend, and wherever the kernel was not built (a
   machine without a C++ compiler: ``pip install .`` then installs without it,
   see ``setup.py``);
-- the derivative: :func:`pair_forces` is a ``jax.custom_jvp`` whose tangent
-  rule is ``jax.jvp`` of the JAX law in the inputs that move (symbolic zeros
-  elsewhere), taken at the kernel's primal: forward and reverse mode follow
-  the trajectory of the forward run, and a checkpointed gradient's forward
-  sweep runs the kernel alone.
+- the derivative: :func:`pair_forces` and :func:`wall_forces` are
+  ``jax.custom_jvp`` functions whose tangent rule is ``jax.jvp`` of the JAX
+  law in the inputs that move (symbolic zeros elsewhere), taken at the
+  kernel's primal (:func:`jaxdem.engine._ffi.with_reference_jvp`): forward and
+  reverse mode follow the trajectory of the forward run, and a checkpointed
+  gradient's forward sweep runs the kernel alone.
 
 Set ``JAXDEM_PAIR_KERNEL=0`` before the first step is traced to use the JAX
-law everywhere (:func:`enabled` reads it at trace time). Under ``vmap`` one
-call evaluates every member (``vmap_method="broadcast_all"``), the members
-shared between two threads, each member's sums as in a call of its own.
+law everywhere, pairs and walls (:func:`enabled` reads it at trace time).
+Under ``vmap`` one call evaluates every member (``vmap_method="broadcast_all"``),
+the members shared between two threads, each member's sums as in a call of
+its own.
 """
 
 from __future__ import annotations
