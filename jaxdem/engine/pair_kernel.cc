@@ -526,45 +526,79 @@ template <typename E>
 using PairsFn = void (*)(const Options&, const Inputs<E>&, int64_t, int64_t, E* const*,
                          int32_t*, E*);
 
-// A member's list is split in two halves at a block boundary once it holds
-// kThreadedPairs listed entries (its unused tail is empty): the first half is
-// summed into the results, the second into ``half``, added in a fixed order.
-// The halves run on two threads (``pool``) or one; the bits are the same.
+// A range [begin, end) of a member's list evaluated, its sums added into the
+// given results (six columns of forces and torques, counts, worst ratios).
 template <typename E>
-void member(const Options& o, PairsFn<E> run, const Member<E>& m, ffi::ThreadPool* pool) {
-  const int64_t n = m.x.n, groups = o.groups;
-  for (int k = 0; k < 6; ++k) std::memset(m.ft[k], 0, sizeof(E) * n);
-  std::fill(m.count, m.count + groups, 0);
-  std::fill(m.worst, m.worst + groups, E(0));
-  int64_t listed = m.p_count;
-  while (listed > 0 && m.x.lo_id[listed - 1] >= n && m.x.hi_id[listed - 1] >= n) --listed;
+using Range = std::function<void(int64_t, int64_t, E* const*, int32_t*, E*)>;
+
+// A member's list of ``q`` entries, ``listed`` of them before its empty tail,
+// into zeroed results. It is split in two halves at a block boundary once it
+// holds kThreadedPairs listed entries: the first half is summed into the
+// results, the second into ``half``, added in a fixed order. The halves run on
+// two threads (``pool``) or one; the bits are the same.
+template <typename E>
+void halves(int64_t n, int64_t groups, int64_t q, int64_t listed, E* const* ft, int32_t* count,
+            E* worst, const Range<E>& range, ffi::ThreadPool* pool) {
+  for (int k = 0; k < 6; ++k) std::memset(ft[k], 0, sizeof(E) * n);
+  std::fill(count, count + groups, 0);
+  std::fill(worst, worst + groups, E(0));
   if (listed < kThreadedPairs) {
-    run(o, m.x, 0, m.p_count, m.ft, m.count, m.worst);
+    range(0, q, ft, count, worst);
     return;
   }
-  const int64_t split = std::min(m.p_count, (listed / 2 + kBlock - 1) / kBlock * kBlock);
+  const int64_t split = std::min(q, (listed / 2 + kBlock - 1) / kBlock * kBlock);
   auto half = std::make_shared<Half<E>>(n, groups);
-  const Member<E> mm = m;
-  auto first = [&o, run, &mm, split]() { run(o, mm.x, 0, split, mm.ft, mm.count, mm.worst); };
-  std::function<void()> second = [o, run, mm, split, half, n]() {
+  auto first = [&]() { range(0, split, ft, count, worst); };
+  std::function<void()> second = [range, split, q, half, n]() {
     E* hft[6];
     for (int k = 0; k < 6; ++k) hft[k] = half->ft.data() + k * n;
-    run(o, mm.x, split, mm.p_count, hft, half->count.data(), half->worst.data());
+    range(split, q, hft, half->count.data(), half->worst.data());
   };
   if (pool != nullptr) {
-    share<std::function<void()>>(*pool, first, second);
+    share<std::function<void()>>(*pool, std::function<void()>(first), second);
   } else {
     first();
     second();
   }
   for (int k = 0; k < 6; ++k) {
     const E* h = half->ft.data() + k * n;
-    for (int64_t i = 0; i < n; ++i) m.ft[k][i] += h[i];
+    for (int64_t i = 0; i < n; ++i) ft[k][i] += h[i];
   }
   for (int64_t k = 0; k < groups; ++k) {
-    m.count[k] += half->count[k];
-    m.worst[k] = nan_max(m.worst[k], half->worst[k]);
+    count[k] += half->count[k];
+    worst[k] = nan_max(worst[k], half->worst[k]);
   }
+}
+
+template <typename E>
+void member(const Options& o, PairsFn<E> run, const Member<E>& m, ffi::ThreadPool* pool) {
+  const int64_t n = m.x.n;
+  int64_t listed = m.p_count;
+  while (listed > 0 && m.x.lo_id[listed - 1] >= n && m.x.hi_id[listed - 1] >= n) --listed;
+  const Inputs<E> x = m.x;
+  const Range<E> range = [o, run, x](int64_t b, int64_t e, E* const* ft, int32_t* c, E* w) {
+    run(o, x, b, e, ft, c, w);
+  };
+  halves<E>(n, o.groups, m.p_count, listed, m.ft, m.count, m.worst, range, pool);
+}
+
+// A batch of members (vmap): one member on the calling thread with its list in
+// halves, several shared between two threads, each member on one.
+template <typename M, typename One>
+void members_of(ffi::ThreadPool& pool, const std::vector<M>& members, One one) {
+  if (members.size() == 1) {
+    one(members[0], &pool);
+    return;
+  }
+  const size_t mid = (members.size() + 1) / 2;
+  std::function<void()> mine = [&members, one, mid]() {
+    for (size_t b = 0; b < mid; ++b) one(members[b], nullptr);
+  };
+  auto shared = std::make_shared<std::vector<M>>(members);
+  std::function<void()> theirs = [shared, one, mid]() {
+    for (size_t b = mid; b < shared->size(); ++b) one((*shared)[b], nullptr);
+  };
+  share<std::function<void()>>(pool, mine, theirs);
 }
 
 template <typename E>
@@ -609,20 +643,9 @@ ffi::Error Run(const Options& o, ffi::ThreadPool pool, ffi::RemainingArgs args,
     m.count = data<int32_t>(*out(13)) + b * groups;
     m.worst = data<E>(*out(14)) + b * groups;
   }
-  if (batch == 1) {
-    member<E>(o, run, members[0], &pool);
-    return ffi::Error::Success();
-  }
-  // a batch: the members shared between two threads, each member on one
-  const int64_t mid = (batch + 1) / 2;
-  std::function<void()> mine = [&o, run, &members, mid]() {
-    for (int64_t b = 0; b < mid; ++b) member<E>(o, run, members[b], nullptr);
-  };
-  auto shared = std::make_shared<std::vector<Member<E>>>(members);
-  std::function<void()> theirs = [o, run, shared, mid]() {
-    for (size_t b = mid; b < shared->size(); ++b) member<E>(o, run, (*shared)[b], nullptr);
-  };
-  share<std::function<void()>>(pool, mine, theirs);
+  members_of(pool, members, [o, run](const Member<E>& m, ffi::ThreadPool* p) {
+    member<E>(o, run, m, p);
+  });
   return ffi::Error::Success();
 }
 
@@ -765,44 +788,16 @@ template <typename E>
 using WallsFn = void (*)(const Options&, const WallMember<E>&, int64_t, int64_t, E* const*,
                          int32_t*, E*);
 
-// A member's wall list, in two halves on two threads (or one) from kThreadedPairs
-// listed entries, as ``member`` does for a pair list: the same bits either way.
+// A member's wall list, in halves as a pair list (``halves``).
 template <typename E>
 void wall_member(const Options& o, WallsFn<E> run, const WallMember<E>& x,
                  ffi::ThreadPool* pool) {
-  const int64_t n = x.n, groups = o.groups;
-  for (int k = 0; k < 6; ++k) std::memset(x.ft[k], 0, sizeof(E) * n);
-  std::fill(x.count, x.count + groups, 0);
-  std::fill(x.worst, x.worst + groups, E(0));
   int64_t listed = x.q;
-  while (listed > 0 && x.wall_p[listed - 1] >= n) --listed;
-  if (listed < kThreadedPairs) {
-    run(o, x, 0, x.q, x.ft, x.count, x.worst);
-    return;
-  }
-  const int64_t split = std::min(x.q, (listed / 2 + kBlock - 1) / kBlock * kBlock);
-  auto half = std::make_shared<Half<E>>(n, groups);
-  const WallMember<E> xx = x;
-  auto first = [&o, run, &xx, split]() { run(o, xx, 0, split, xx.ft, xx.count, xx.worst); };
-  std::function<void()> second = [o, run, xx, split, half, n]() {
-    E* hft[6];
-    for (int k = 0; k < 6; ++k) hft[k] = half->ft.data() + k * n;
-    run(o, xx, split, xx.q, hft, half->count.data(), half->worst.data());
+  while (listed > 0 && x.wall_p[listed - 1] >= x.n) --listed;
+  const Range<E> range = [o, run, x](int64_t b, int64_t e, E* const* ft, int32_t* c, E* w) {
+    run(o, x, b, e, ft, c, w);
   };
-  if (pool != nullptr) {
-    share<std::function<void()>>(*pool, first, second);
-  } else {
-    first();
-    second();
-  }
-  for (int k = 0; k < 6; ++k) {
-    const E* h = half->ft.data() + k * n;
-    for (int64_t i = 0; i < n; ++i) x.ft[k][i] += h[i];
-  }
-  for (int64_t k = 0; k < groups; ++k) {
-    x.count[k] += half->count[k];
-    x.worst[k] = nan_max(x.worst[k], half->worst[k]);
-  }
+  halves<E>(x.n, o.groups, x.q, listed, x.ft, x.count, x.worst, range, pool);
 }
 
 template <typename E>
@@ -848,20 +843,9 @@ ffi::Error RunWalls(const Options& o, ffi::ThreadPool pool, ffi::RemainingArgs a
     x.count = data<int32_t>(*out(13)) + b * groups;
     x.worst = data<E>(*out(14)) + b * groups;
   }
-  if (batch == 1) {
-    wall_member<E>(o, run, members[0], &pool);
-    return ffi::Error::Success();
-  }
-  // a batch: the members shared between two threads, as the pair lists' are
-  const int64_t mid = (batch + 1) / 2;
-  std::function<void()> mine = [&o, run, &members, mid]() {
-    for (int64_t b = 0; b < mid; ++b) wall_member<E>(o, run, members[b], nullptr);
-  };
-  auto shared = std::make_shared<std::vector<WallMember<E>>>(members);
-  std::function<void()> theirs = [o, run, shared, mid]() {
-    for (size_t b = mid; b < shared->size(); ++b) wall_member<E>(o, run, (*shared)[b], nullptr);
-  };
-  share<std::function<void()>>(pool, mine, theirs);
+  members_of(pool, members, [o, run](const WallMember<E>& x, ffi::ThreadPool* p) {
+    wall_member<E>(o, run, x, p);
+  });
   return ffi::Error::Success();
 }
 

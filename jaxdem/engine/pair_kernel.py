@@ -68,8 +68,6 @@ def usable(mat, particles) -> bool:
 def _call(model, cfg, mat, dt, particles, lo, hi, hist):
     """One ``ffi_call``: the same results as ``forces.pair_forces`` (see there)."""
     dtype = particles.radius.dtype
-    n, p = particles.radius.shape[0], lo.shape[0]
-    rows = lambda v: v.stack(axis=1)  # noqa: E731  (N, 3) rows, as the state holds them
     scalars = jnp.stack(
         [
             jnp.asarray(x, dtype)
@@ -86,22 +84,39 @@ def _call(model, cfg, mat, dt, particles, lo, hi, hist):
             )
         ]  # fmt: skip
     )
+    box = (0.0, 0.0, 0.0) if cfg.periodic_box is None else tuple(cfg.periodic_box)
+    return _contacts(
+        _TARGET, (lo, hi), (scalars,), model, cfg.groups, particles, hist,
+        periodic=cfg.periodic_box is not None,
+        box_x=np.float64(box[0]), box_y=np.float64(box[1]), box_z=np.float64(box[2]),
+    )  # fmt: skip
+
+
+def _contacts(target, ids, extra, model, groups, particles, hist, **attrs):
+    """The kernel ``target`` on a list: per-particle force and torque, the new history
+    of the list's ``hist``, the touching count and largest overlap ratio.
+
+    Its operands: the particle columns (positions, velocities and spins as
+    ``(N, 3)`` rows, as the state holds them), the list's two index columns
+    ``ids``, its history, then ``extra``; ``attrs`` beyond the contact model's.
+    """
+    dtype = particles.radius.dtype
+    n, q = particles.radius.shape[0], hist.twist.shape[0]
+    rows = lambda v: v.stack(axis=1)  # noqa: E731
     operands = (
         rows(particles.pos), rows(particles.pos_lo), rows(particles.vel), rows(particles.spin),
         particles.radius, particles.radius_lo, particles.mass,
-        lo.astype(jnp.int32), hi.astype(jnp.int32),
+        *(i.astype(jnp.int32) for i in ids),
         hist.slip.x, hist.slip.y, hist.slip.z, hist.roll.x, hist.roll.y, hist.roll.z, hist.twist,
-        scalars,
+        *extra,
     )  # fmt: skip
-    groups = cfg.groups
     tally = (groups,) if groups > 1 else ()
     shapes = (
         [jax.ShapeDtypeStruct((n,), dtype)] * 6
-        + [jax.ShapeDtypeStruct((p,), dtype)] * 7
+        + [jax.ShapeDtypeStruct((q,), dtype)] * 7
         + [jax.ShapeDtypeStruct(tally, jnp.int32), jax.ShapeDtypeStruct(tally, dtype)]
     )
-    box = (0.0, 0.0, 0.0) if cfg.periodic_box is None else tuple(cfg.periodic_box)
-    out = jax.ffi.ffi_call(_TARGET, shapes, vmap_method="broadcast_all")(
+    out = jax.ffi.ffi_call(target, shapes, vmap_method="broadcast_all")(
         *operands,
         friction=np.int32(0 if model.friction == "cundall" else 1),
         onset=np.int32(0 if model.onset == "resolved" else 1),
@@ -109,15 +124,11 @@ def _call(model, cfg, mat, dt, particles, lo, hi, hist):
         twisting=bool(model.twisting),
         clip_attractive=bool(model.clip_attractive),
         groups=np.int64(groups),
-        periodic=cfg.periodic_box is not None,
-        box_x=np.float64(box[0]),
-        box_y=np.float64(box[1]),
-        box_z=np.float64(box[2]),
+        **attrs,
     )
     V3 = type(particles.pos)
-    force, torque = V3(*out[0:3]), V3(*out[3:6])
     new_hist = type(hist)(V3(*out[6:9]), V3(*out[9:12]), out[12])
-    return force, torque, new_hist, out[13], out[14]
+    return V3(*out[0:3]), V3(*out[3:6]), new_hist, out[13], out[14]
 
 
 def pair_forces(reference, model, cfg, mat, dt, particles, nbrs, hist):
@@ -150,35 +161,9 @@ def walls_usable(walls, particles) -> bool:
 
 def _wall_call(model, groups, wall_rows, dt, particles, wall_p, wall_w, hist):
     """One ``ffi_call`` for the wall list: the results of ``forces.wall_forces``."""
-    dtype = particles.radius.dtype
-    n, q = particles.radius.shape[0], wall_p.shape[0]
-    rows = lambda v: v.stack(axis=1)  # noqa: E731
     wall_pos, wall_vel, normal, material = wall_rows
-    operands = (
-        rows(particles.pos), rows(particles.pos_lo), rows(particles.vel), rows(particles.spin),
-        particles.radius, particles.radius_lo, particles.mass,
-        wall_p.astype(jnp.int32), wall_w.astype(jnp.int32),
-        hist.slip.x, hist.slip.y, hist.slip.z, hist.roll.x, hist.roll.y, hist.roll.z, hist.twist,
-        wall_pos, wall_vel, normal, material, jnp.asarray(dt, dtype),
-    )  # fmt: skip
-    tally = (groups,) if groups > 1 else ()
-    shapes = (
-        [jax.ShapeDtypeStruct((n,), dtype)] * 6
-        + [jax.ShapeDtypeStruct((q,), dtype)] * 7
-        + [jax.ShapeDtypeStruct(tally, jnp.int32), jax.ShapeDtypeStruct(tally, dtype)]
-    )
-    out = jax.ffi.ffi_call(_WALLS, shapes, vmap_method="broadcast_all")(
-        *operands,
-        friction=np.int32(0 if model.friction == "cundall" else 1),
-        onset=np.int32(0 if model.onset == "resolved" else 1),
-        rolling=bool(model.rolling),
-        twisting=bool(model.twisting),
-        clip_attractive=bool(model.clip_attractive),
-        groups=np.int64(groups),
-    )
-    V3 = type(particles.pos)
-    new_hist = type(hist)(V3(*out[6:9]), V3(*out[9:12]), out[12])
-    return V3(*out[0:3]), V3(*out[3:6]), new_hist, out[13], out[14]
+    extra = (wall_pos, wall_vel, normal, material, jnp.asarray(dt, particles.radius.dtype))
+    return _contacts(_WALLS, (wall_p, wall_w), extra, model, groups, particles, hist)
 
 
 def wall_forces(reference, model, walls, time, dt, particles, nbrs, hist, groups):
