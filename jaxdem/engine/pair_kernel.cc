@@ -601,6 +601,23 @@ void members_of(ffi::ThreadPool& pool, const std::vector<M>& members, One one) {
   share<std::function<void()>>(pool, mine, theirs);
 }
 
+// The operands and results every contact list shares, in the layout of both
+// handlers: the particle columns (operands 0-6), the history in (9-15) and out
+// (results 6-12); ``x`` is a member's Inputs or WallMember, ``q`` its list length.
+template <typename E, typename X, typename In, typename Out>
+void columns(X& x, In in, Out out, int64_t b, int64_t n, int64_t q) {
+  x.n = n;
+  x.pos = data<E>(in(0)) + b * 3 * n;
+  x.pos_lo = data<E>(in(1)) + b * 3 * n;
+  x.vel = data<E>(in(2)) + b * 3 * n;
+  x.spin = data<E>(in(3)) + b * 3 * n;
+  x.radius = data<E>(in(4)) + b * n;
+  x.radius_lo = data<E>(in(5)) + b * n;
+  x.mass = data<E>(in(6)) + b * n;
+  for (int k = 0; k < 7; ++k) x.hist[k] = data<E>(in(9 + k)) + b * q;
+  for (int k = 0; k < 7; ++k) x.out_hist[k] = data<E>(*out(6 + k)) + b * q;
+}
+
 template <typename E>
 ffi::Error Run(const Options& o, ffi::ThreadPool pool, ffi::RemainingArgs args,
                ffi::RemainingRets rets) {
@@ -625,19 +642,10 @@ ffi::Error Run(const Options& o, ffi::ThreadPool pool, ffi::RemainingArgs args,
   for (int64_t b = 0; b < batch; ++b) {
     Member<E>& m = members[b];
     Inputs<E>& x = m.x;
-    x.n = n;
-    x.pos = data<E>(in(0)) + b * 3 * n;
-    x.pos_lo = data<E>(in(1)) + b * 3 * n;
-    x.vel = data<E>(in(2)) + b * 3 * n;
-    x.spin = data<E>(in(3)) + b * 3 * n;
-    x.radius = data<E>(in(4)) + b * n;
-    x.radius_lo = data<E>(in(5)) + b * n;
-    x.mass = data<E>(in(6)) + b * n;
+    columns<E>(x, in, out, b, n, p_count);
     x.lo_id = data<int32_t>(in(7)) + b * p_count;
     x.hi_id = data<int32_t>(in(8)) + b * p_count;
-    for (int k = 0; k < 7; ++k) x.hist[k] = data<E>(in(9 + k)) + b * p_count;
     x.par = data<E>(in(16)) + b * 9;
-    for (int k = 0; k < 7; ++k) x.out_hist[k] = data<E>(*out(6 + k)) + b * p_count;
     m.p_count = p_count;
     for (int k = 0; k < 6; ++k) m.ft[k] = data<E>(*out(k)) + b * n;
     m.count = data<int32_t>(*out(13)) + b * groups;
@@ -822,24 +830,16 @@ ffi::Error RunWalls(const Options& o, ffi::ThreadPool pool, ffi::RemainingArgs a
   std::vector<WallMember<E>> members(batch);
   for (int64_t b = 0; b < batch; ++b) {
     WallMember<E>& x = members[b];
-    x.n = n, x.q = q, x.w = w;
-    x.pos = data<E>(in(0)) + b * 3 * n;
-    x.pos_lo = data<E>(in(1)) + b * 3 * n;
-    x.vel = data<E>(in(2)) + b * 3 * n;
-    x.spin = data<E>(in(3)) + b * 3 * n;
-    x.radius = data<E>(in(4)) + b * n;
-    x.radius_lo = data<E>(in(5)) + b * n;
-    x.mass = data<E>(in(6)) + b * n;
+    columns<E>(x, in, out, b, n, q);
+    x.q = q, x.w = w;
     x.wall_p = data<int32_t>(in(7)) + b * q;
     x.wall_w = data<int32_t>(in(8)) + b * q;
-    for (int k = 0; k < 7; ++k) x.hist[k] = data<E>(in(9 + k)) + b * q;
     x.wall_pos = data<E>(in(16)) + b * 3 * w;
     x.wall_vel = data<E>(in(17)) + b * 3 * w;
     x.normal = data<E>(in(18)) + b * 3 * w;
     x.material = data<E>(in(19)) + b * 8 * w;
     x.dt = data<E>(in(20))[b];
     for (int k = 0; k < 6; ++k) x.ft[k] = data<E>(*out(k)) + b * n;
-    for (int k = 0; k < 7; ++k) x.out_hist[k] = data<E>(*out(6 + k)) + b * q;
     x.count = data<int32_t>(*out(13)) + b * groups;
     x.worst = data<E>(*out(14)) + b * groups;
   }
