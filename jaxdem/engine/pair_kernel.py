@@ -116,7 +116,11 @@ def _contacts(target, ids, extra, model, groups, particles, hist, **attrs):
         + [jax.ShapeDtypeStruct((q,), dtype)] * 7
         + [jax.ShapeDtypeStruct(tally, jnp.int32), jax.ShapeDtypeStruct(tally, dtype)]
     )
-    out = jax.ffi.ffi_call(target, shapes, vmap_method="broadcast_all")(
+    # The history is updated in place (each entry is read before it is written).
+    in_place = {9 + k: 6 + k for k in range(7)}
+    out = jax.ffi.ffi_call(
+        target, shapes, vmap_method="broadcast_all", input_output_aliases=in_place
+    )(
         *operands,
         friction=np.int32(0 if model.friction == "cundall" else 1),
         onset=np.int32(0 if model.onset == "resolved" else 1),
