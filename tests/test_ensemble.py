@@ -59,7 +59,7 @@ def _assert_pack_then_unpack_gives_back(state):
     from jaxdem.engine import packing
 
     back = jax.jit(lambda s: packing.unpack(packing.pack(s), s))(state)  # one compilation
-    same = ("idx", "lo", "hi", "wall_p", "wall_w", "ref_pos", "n_pairs", "n_wall_pairs")
+    same = ("lo", "hi", "wall_p", "wall_w", "ref_pos", "n_pairs", "n_wall_pairs")
     for name in same:
         np.testing.assert_array_equal(getattr(back.nbrs, name), getattr(state.nbrs, name))
     for a, b in zip(jax.tree.leaves(back.contacts), jax.tree.leaves(state.contacts), strict=True):

@@ -65,22 +65,19 @@ def reference_pairs(pos, radius, skin, periodic_box=None, rel_band=1e-5):
 
 
 def listed_pairs(nbrs):
-    """Pairs ``(i, j)`` of a :class:`NeighborList`; checks the slots ``idx`` and
-    the flat list ``lo``/``hi`` hold the same pairs, each once, ``i < j``."""
-    idx = np.asarray(nbrs.idx)
-    n = idx.shape[1]
-    from_slots = []
-    for p in range(n):
-        col = idx[:, p]
-        from_slots += [(p, int(j)) for j in col[col < n]]
+    """Pairs ``(i, j)`` of a :class:`NeighborList`; checks the list holds each once,
+    ``i < j``, sorted by ``i``, its entries first and its count in ``n_pairs``."""
+    n = np.asarray(nbrs.ref_pos).shape[0]
     lo, hi = np.asarray(nbrs.lo), np.asarray(nbrs.hi)
     used = lo < n
-    from_flat = list(zip(lo[used].tolist(), hi[used].tolist(), strict=True))
-    assert len(set(from_slots)) == len(from_slots), "a pair is listed twice"
-    assert sorted(from_flat) == sorted(from_slots), "flat pair list differs from the slots"
+    k = int(used.sum())
+    assert used[:k].all() and not used[k:].any(), "the list's entries are not at its front"
+    assert np.all(np.diff(lo[:k]) >= 0), "the list is not sorted by its lower index"
+    from_flat = list(zip(lo[:k].tolist(), hi[:k].tolist(), strict=True))
+    assert all(i < j < n for i, j in from_flat)
+    assert len(set(from_flat)) == len(from_flat), "a pair is listed twice"
     assert int(nbrs.n_pairs) == len(from_flat)
-    assert all(i < j for i, j in from_slots)
-    return set(from_slots)
+    return set(from_flat)
 
 
 def assert_same_pairs(nbrs, pos, radius, skin, periodic_box=None):
@@ -164,7 +161,8 @@ def test_backend_matches_bruteforce(backend, kind, periodic_box):
     cfg = _config(backend, periodic_box)
     nbrs = _build(jnp.asarray(pos), jnp.asarray(radius), jnp.arange(N_PACK), cfg)
     assert_same_pairs(nbrs, pos, radius, SKIN, periodic_box)
-    counts = np.sum(np.asarray(nbrs.idx) < N_PACK, axis=0)
+    lo = np.asarray(nbrs.lo)
+    counts = np.bincount(lo[lo < N_PACK], minlength=N_PACK)
     assert int(nbrs.max_count) == counts.max()
     if periodic_box is not None:  # some pairs really are across a face
         x = np.asarray(pos, np.float64)
@@ -191,6 +189,20 @@ def test_large_particles_last_are_paired_directly(periodic_box):
     blind = _build(jnp.asarray(pos), jnp.asarray(radius), jnp.arange(N_PACK),
                    _config("cell", periodic_box, cell_size=2 * R + SKIN))  # fmt: skip
     assert len(listed_pairs(blind)) < len(listed_pairs(nbrs))
+
+
+def test_cells_sharing_a_hash_key_list_each_pair_once():
+    """A hash table of 16 keys for some 200 occupied cells: most particles have
+    neighbour cells that share a key, so the same candidates come from two cells;
+    each pair is still listed once, and the pairs are brute force's."""
+    pos, radius = packing(("poly", "cube"), None)
+    cfg = _config("cell", None, table_size=16, cell_capacity=N_PACK, capacity=96)
+    nbrs = _build(jnp.asarray(pos), jnp.asarray(radius), jnp.arange(N_PACK), cfg)
+    assert not bool(nbrs.overflow)
+    assert_same_pairs(nbrs, pos, radius, SKIN)  # listed_pairs: none twice
+    # the repeats took slots before they were dropped: more than the pairs need
+    lo = np.asarray(nbrs.lo)
+    assert int(nbrs.max_count) > np.bincount(lo[lo < N_PACK], minlength=N_PACK).max()
 
 
 # the cell search with a large tail covers the plain one too
@@ -613,7 +625,7 @@ def test_history_survives_explicit_rebuild_and_matters():
 def _keyed(nbrs, hist, n_walls):
     """{(lo, hi): leaves} for pairs and {(p, w): leaves} for wall contacts."""
     pairs_h, walls_h = hist
-    n = nbrs.idx.shape[1]
+    n = nbrs.ref_pos.shape[0]
     lo, hi = np.asarray(nbrs.lo), np.asarray(nbrs.hi)
     leaves = [np.asarray(x) for x in jax.tree.leaves(pairs_h)]
     pairs = {(int(a), int(b)): tuple(x[k] for x in leaves)

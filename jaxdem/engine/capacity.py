@@ -42,16 +42,17 @@ def fit(cfg: NeighborConfig, nbrs, headroom: float = HEADROOM) -> NeighborConfig
     """Capacities for the counts of ``nbrs`` plus headroom (shrinks or grows).
 
     Floors sized for a dense packing (8 later neighbours and 3 pairs per
-    particle, half the particles at a wall) spare a loose initial state, such
-    as a lattice about to collapse into a pile, a string of reallocations:
-    each one recompiles the step.
+    particle, half the particles at a wall if there are walls) spare a loose
+    initial state, such as a lattice about to collapse into a pile, a string
+    of reallocations: each one recompiles the step.
     """
-    n = nbrs.idx.shape[1]
+    n = nbrs.ref_pos.shape[0]
+    walled = int(nbrs.ref_wall.shape[-2] > 0)  # no walls: no floor for them
     return dataclasses.replace(
         cfg,
         capacity=max(_room(nbrs.max_count, headroom, 2), 8),
         pair_capacity=max(_room(nbrs.n_pairs, PAIR_HEADROOM * headroom / HEADROOM, 64), 3 * n),
-        wall_capacity=max(_room(nbrs.n_wall_pairs, headroom, 16), n // 2 + 16),
+        wall_capacity=max(_room(nbrs.n_wall_pairs, headroom, 16), walled * (n // 2) + 16),
         cell_capacity=max(_room(nbrs.max_occupancy, 1.0, 2), 6),
     )
 

@@ -56,6 +56,13 @@ def _rebuild(state: State, pos, wall_pos, params: Params, system: System, reach)
         state.nbrs, fresh, state.contacts.pairs, state.contacts.walls, params.walls.count
     )
     fresh = eqx.tree_at(lambda s: s.overflow, fresh, state.nbrs.overflow | fresh.overflow)
+    # The new pair list as a value computed after the remap has read the old one:
+    # XLA can then write it over the old list's buffer, instead of copying the old
+    # list through the step that keeps it (twice per step; benchmarks/README.md,
+    # "Scale"). ``lo`` is never negative, so this is ``fresh.lo``, ``fresh.hi``.
+    after = pairs.twist[:1] != pairs.twist[:1]  # a NaN test XLA cannot fold away
+    late = lambda a: jnp.where(after & (a < 0), 0, a)  # noqa: E731
+    fresh = eqx.tree_at(lambda s: (s.lo, s.hi), fresh, (late(fresh.lo), late(fresh.hi)))
     return fresh, Contacts(pairs=pairs, walls=walls)
 
 

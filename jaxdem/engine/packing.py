@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..neighbors.lists import NeighborList, _flatten_pairs, group_of
+from ..neighbors.lists import NeighborList, group_of
 from .state import Contacts, State
 from .system import System
 
@@ -172,7 +172,6 @@ def pack(state: State) -> State:
     nbodies = n if state.bodies is None else state.bodies.com.shape[1]
     total = m * n
     off = _member_offsets(m, n)
-    idx = jnp.where(nb.idx < n, nb.idx + off[:, :, None], total)  # (M, K, N)
     n_pair = jnp.sum(nb.lo < n, axis=1)
     n_wall = jnp.sum(nb.wall_p < n, axis=1)
     p_cap, q_cap = m * nb.lo.shape[1], m * nb.wall_p.shape[1]
@@ -182,7 +181,6 @@ def pack(state: State) -> State:
     # positions, no one reference is right for all: rebuild at the first step.
     same_walls = jnp.all(nb.ref_wall == nb.ref_wall[:1])
     lists = NeighborList(
-        idx=jnp.transpose(idx, (1, 0, 2)).reshape(idx.shape[1], total),
         lo=pairs(jnp.where(nb.lo < n, nb.lo + off, total), total),
         hi=pairs(jnp.where(nb.hi < n, nb.hi + off, total), total),
         wall_p=walls(jnp.where(nb.wall_p < n, nb.wall_p + off, total), total),
@@ -216,21 +214,21 @@ def unpack(packed: State, like: State) -> State:
     """The ensemble state (leading axis ``M``) of ``packed``; ``like`` is the state packed."""
     m, n = like.pos.shape[:2]
     nb, old = packed.nbrs, like.nbrs
-    k, p_cap, q_cap = old.idx.shape[1], old.lo.shape[1], old.wall_p.shape[1]
+    p_cap, q_cap = old.lo.shape[1], old.wall_p.shape[1]
     nbodies = n if like.bodies is None else like.bodies.com.shape[1]
     total = m * n
     off = _member_offsets(m, n)
-    idx = jnp.transpose(nb.idx.reshape(k, m, n), (1, 0, 2))
-    idx = jnp.where(idx < total, idx - off[:, :, None], n)
-    lo, hi, _, n_pair = jax.vmap(lambda i: _flatten_pairs(i, p_cap))(idx)
+    # Both lists are sorted by particle, so each member's entries are one run.
+    pair_owner = group_of(jnp.minimum(nb.lo, total - 1), total, m)
+    n_pair = jax.ops.segment_sum((nb.lo < total).astype(jnp.int32), pair_owner, m)
     wall_owner = group_of(jnp.minimum(nb.wall_p, total - 1), total, m)
     n_wall = jax.ops.segment_sum((nb.wall_p < total).astype(jnp.int32), wall_owner, m)
     kept_p, kept_w = jnp.minimum(n_pair, p_cap), jnp.minimum(n_wall, q_cap)
+    lo, hi = (_split(a, kept_p, p_cap, total) for a in (nb.lo, nb.hi))
     wall_p = _split(nb.wall_p, kept_w, q_cap, total)
     lists = NeighborList(
-        idx=idx,
-        lo=lo,
-        hi=hi,
+        lo=jnp.where(lo < total, lo - off, n),
+        hi=jnp.where(hi < total, hi - off, n),
         wall_p=jnp.where(wall_p < total, wall_p - off, n),
         wall_w=_split(nb.wall_w, kept_w, q_cap, 0),
         ref_pos=nb.ref_pos.reshape(m, n, 3),

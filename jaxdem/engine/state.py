@@ -146,7 +146,8 @@ class State(eqx.Module):
                 f"KE={float(self.kinetic_energy()):.4g} J, "
                 f"contacts={int(self.diagnostics.n_pair_contacts)}+"
                 f"{int(self.diagnostics.n_wall_contacts)} wall, "
-                f"neighbour slots={self.nbrs.idx.shape[0]}, builds={int(self.nbrs.n_builds)})"
+                f"neighbour pairs={int(self.nbrs.n_pairs)}/{self.nbrs.lo.shape[0]}, "
+                f"builds={int(self.nbrs.n_builds)})"
             )
         except (TypeError, ValueError):  # traced or batched
             return f"State(pos={getattr(self.pos, 'shape', None)})"

@@ -2,10 +2,10 @@
 
 Layout (all capacities static, sentinel ``N`` for an empty entry):
 
-- ``idx`` ``(K, N)``: column ``p`` lists the neighbours ``j > p`` within
-  ``s_p + s_j + skin`` (each pair once, from its lower index).
-- ``lo``, ``hi`` ``(P,)``: the same pairs as a flat list (sorted by ``lo``);
-  the contact law runs over this list, so its cost scales with the number of
+- ``lo``, ``hi`` ``(P,)``: the pairs within ``s_p + s_j + skin``, each once
+  from its lower index ``lo`` (sorted by ``lo``, at most ``K`` per particle:
+  a build collects each particle's neighbours ``j > p`` in ``K`` slots and
+  flattens them); the contact law runs over this list, so its cost scales with the number of
   near pairs, not with ``K N``. Measured on XLA's CPU backend: evaluating
   only the ~22k near pairs of the settled 6400-sphere box and scatter-adding
   the results is several times faster than evaluating fixed ``(K, N)``
@@ -167,8 +167,8 @@ class NeighborList(eqx.Module):
     """The lists plus the bookkeeping of the skin criterion.
 
     Attributes:
-        idx: ``(K, N)`` int32 neighbours with a higher index (``N``: empty).
-        lo, hi: ``(P,)`` int32 pair list (``lo < hi``; ``N``: empty entry).
+        lo, hi: ``(P,)`` int32 pair list (``lo < hi``, sorted by ``lo``, at
+            most ``K`` entries per ``lo``; ``N``: empty entry).
         wall_p, wall_w: ``(Q,)`` int32 particle and wall of each
             particle-wall candidate (``N`` / ``0`` when empty).
         ref_pos: ``(N, 3)`` particle positions at the last build.
@@ -181,7 +181,6 @@ class NeighborList(eqx.Module):
         n_pairs, n_wall_pairs: entries used in the pair and wall lists.
     """
 
-    idx: Array
     lo: Array
     hi: Array
     wall_p: Array
@@ -303,14 +302,21 @@ def _cell_keys(cells, cfg: NeighborConfig, group=0):
     return h & (cfg.table_size - 1)
 
 
+_OFFSETS = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij")).reshape(3, 27)
+
+
 def _cell_blocks(pos_t, cfg: NeighborConfig):
     """The cell search's candidates, one block per neighbour cell.
 
     Returns ``block(b)``, the ``(M, N)`` candidates in the ``b``-th of the 27
     cells around each particle (``M = cell_capacity``; ``N``: empty), and the
-    largest cell occupancy. The caller evaluates the blocks one at a time, so
-    the search holds ``M N`` candidates at once, not ``27 M N`` (at 10^6
-    spheres the difference is 2.3 KB per sphere; benchmarks/README.md, "Scale").
+    largest cell occupancy. The caller evaluates the blocks one at a time, and
+    each block computes its cells' keys itself, so the search holds ``M N``
+    candidates at once, not ``27 M N`` (at 10^6 spheres the difference is 2.3
+    KB per sphere; benchmarks/README.md, "Scale"). In a periodic box of at
+    least 3 cells along each axis the 27 keys are distinct cells; in free
+    space two can share a hash key, and :func:`_drop_repeats` removes the
+    candidates that brings twice.
     """
     n = pos_t.shape[1]
     if cfg.periodic_box is None:
@@ -323,29 +329,41 @@ def _cell_blocks(pos_t, cfg: NeighborConfig):
     group = group_of(jnp.arange(n, dtype=jnp.int32), n, cfg.groups) if cfg.groups > 1 else 0
     keys = _cell_keys(cells, cfg, group)
     order = jnp.argsort(keys)
-    offsets = jnp.stack(
-        jnp.meshgrid(*([jnp.arange(-1, 2, dtype=jnp.int32)] * 3), indexing="ij")
-    ).reshape(3, 27)
-    nkeys = _cell_keys(cells[:, None, :] + offsets[:, :, None], cfg, group)  # (27, N)
     n_keys = (
         cfg.table_size if cfg.periodic_box is None else cfg.groups * int(np.prod(cfg.grid_shape))
     )
     counts = jnp.zeros((n_keys,), jnp.int32).at[keys].add(1)
     starts = jnp.cumsum(counts) - counts  # first sorted position of each key
+    offsets = jnp.asarray(_OFFSETS, jnp.int32)
 
     def block(b):
-        key = nkeys[b]
-        # Two offsets can share a key (hash collision, small periodic grid): visit once.
-        earlier = jnp.arange(27)[:, None] < b
-        dup = jnp.any((nkeys == key[None, :]) & earlier, axis=0)
+        key = _cell_keys(cells + offsets[:, b, None], cfg, group)
         start = starts[key]
-        stop = jnp.where(dup, start, start + counts[key])
+        stop = start + counts[key]
         slot = start[None, :] + jnp.arange(cfg.cell_capacity)[:, None]
         return jnp.where(slot < stop[None, :], order[jnp.minimum(slot, n - 1)], n)
 
     # Every occupied cell is visited by its own particles: the largest count is
     # the largest occupancy any particle sees.
     return block, jnp.max(counts)
+
+
+def _drop_repeats(idx, n):
+    """``idx`` ``(K, N)`` with each column's repeated entries emptied (``n``).
+
+    Two of a particle's 27 neighbour cells can share a hash key (free space;
+    a periodic box under 3 cells wide), and then the same candidates come from
+    both: the first is kept. The duplicates took slots, so the count that
+    checks the capacity counts them too (an overflow, if any, is reported).
+    """
+    k = idx.shape[0]
+
+    def drop(r, idx):
+        row = idx[r]
+        seen = jnp.any((idx == row[None, :]) & (jnp.arange(k)[:, None] < r), axis=0)
+        return idx.at[r].set(jnp.where(seen, n, row))
+
+    return jax.lax.fori_loop(1, k, drop, idx)
 
 
 def _candidates_brute(n):
@@ -355,19 +373,20 @@ def _candidates_brute(n):
 def _flatten_pairs(idx, capacity):
     """The valid slots of ``idx`` ``(K, N)`` as a flat ``(capacity,)`` list, ``p``-major.
 
-    Returns ``lo``, ``hi``, the pair index of every slot (``-1`` if empty) and
-    the number of pairs.
+    Returns ``lo``, ``hi`` and the number of pairs. Each entry's place is its
+    column's first place (a prefix sum over the ``N`` columns) plus its rank
+    in the column, so no array of ``K N`` ranks is summed.
     """
     k, n = idx.shape
-    flat_hi = idx.T.reshape(-1)
-    flat_lo = jnp.repeat(jnp.arange(n, dtype=jnp.int32), k)
-    valid = flat_hi < n
-    rank = jnp.cumsum(valid) - 1
-    target = jnp.where(valid, rank, capacity)  # out of range: dropped
-    lo = jnp.full((capacity,), n, jnp.int32).at[target].set(flat_lo, mode="drop")
-    hi = jnp.full((capacity,), n, jnp.int32).at[target].set(flat_hi, mode="drop")
-    slot_pair = jnp.where(valid, rank, -1).reshape(n, k).T
-    return lo, hi, slot_pair.astype(jnp.int32), jnp.sum(valid)
+    valid = idx < n
+    rank = jnp.cumsum(valid, axis=0, dtype=jnp.int32) - 1  # within the column
+    per = rank[-1] + 1
+    first = jnp.cumsum(per) - per
+    target = jnp.where(valid, first[None, :] + rank, capacity)  # out of range: dropped
+    own = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[None, :], (k, n))
+    lo = jnp.full((capacity,), n, jnp.int32).at[target].set(own, mode="drop")
+    hi = jnp.full((capacity,), n, jnp.int32).at[target].set(idx, mode="drop")
+    return lo, hi, jnp.sum(per)
 
 
 def _wall_candidates(pos, radius, wall_pos, wall_normal, cfg, margin):
@@ -427,6 +446,8 @@ def build(
         block, occupancy = _cell_blocks(pos_t, cfg)
         cell_overflow = occupancy > cfg.cell_capacity
         lists = jax.lax.fori_loop(0, 27, lambda b, ls: keep(ls, block(b)), lists)
+        if cfg.periodic_box is None or min(cfg.grid_shape) < 3:
+            lists = (_drop_repeats(lists[0].reshape(cfg.capacity, n), n).reshape(-1), lists[1])
     elif cfg.backend == "brute":
         occupancy, cell_overflow = jnp.asarray(n, jnp.int32), jnp.asarray(False)
         lists = keep(lists, _candidates_brute(n))
@@ -441,7 +462,7 @@ def build(
         mask = _pair_mask(pos_t, radius, body, extra, cfg, margin)
         lists = _compact_into(lists, extra, mask, cfg.capacity)
     idx, max_count = lists[0].reshape(cfg.capacity, n), jnp.max(lists[1], initial=0)
-    lo, hi, _, n_pairs = _flatten_pairs(idx, cfg.pair_capacity)
+    lo, hi, n_pairs = _flatten_pairs(idx, cfg.pair_capacity)
     wall_p, wall_w, n_wall = _wall_candidates(pos, radius, wall_pos, wall_normal, cfg, margin)
     overflow = (
         cell_overflow
@@ -450,7 +471,6 @@ def build(
         | (n_wall > cfg.wall_capacity)
     )
     return NeighborList(
-        idx=idx,
         lo=lo,
         hi=hi,
         wall_p=wall_p,
@@ -482,20 +502,19 @@ def remap_history(
     keeps its history bit for bit, a new one starts at zero. The lists may
     have different capacities.
     """
-    n = new.idx.shape[1]
-    _, _, old_slot_pair, _ = _flatten_pairs(old.idx, old.lo.shape[0])
-    # For each new slot (k, p): the old slot of p holding the same neighbour.
-    match = (new.idx[:, None, :] == old.idx[None, :, :]) & (new.idx[:, None, :] < n)
-    src_slot = jnp.sum(jnp.where(match, old_slot_pair[None, :, :] + 1, 0), axis=1) - 1
-    flat_src = src_slot.T.reshape(-1)
-    valid = new.idx.T.reshape(-1) < n
-    rank = jnp.cumsum(valid) - 1
-    p_cap = new.lo.shape[0]
-    src = (
-        jnp.full((p_cap,), -1, jnp.int32)
-        .at[jnp.where(valid, rank, p_cap)]
-        .set(flat_src.astype(jnp.int32), mode="drop")
-    )
+    n = new.ref_pos.shape[0]
+    # Both pair lists are sorted by ``lo``: the pair (p, j) of the new list, if
+    # it was in the old one, is among the first ``max_count`` old entries of p.
+    size = old.lo.shape[0]
+    per = jnp.zeros((n + 1,), jnp.int32).at[old.lo].add(1)[:n]
+    first = (jnp.cumsum(per) - per)[jnp.minimum(new.lo, n - 1)]
+
+    def look(k, src):
+        at = jnp.minimum(first + k, max(size - 1, 0))
+        hit = (new.lo < n) & (old.lo[at] == new.lo) & (old.hi[at] == new.hi)
+        return jnp.where(hit, at, src)
+
+    src = jax.lax.fori_loop(0, old.max_count, look, jnp.full(new.lo.shape, -1, jnp.int32))
     new_pairs = _gather_history(pairs, src, src >= 0)
     if n_walls == 0:
         return new_pairs, _gather_history(walls, jnp.zeros_like(new.wall_p), new.wall_p < 0)
@@ -508,13 +527,12 @@ def remap_history(
 
 def _each_list(nbrs: NeighborList, cfg: NeighborConfig, to) -> NeighborList:
     """``nbrs`` with each list replaced by ``to(list, capacity of cfg, padding value)``."""
-    n = nbrs.idx.shape[1]
+    n = nbrs.ref_pos.shape[0]
     p, q = cfg.pair_capacity, cfg.wall_capacity
     return eqx.tree_at(
-        lambda s: (s.idx, s.lo, s.hi, s.wall_p, s.wall_w),
+        lambda s: (s.lo, s.hi, s.wall_p, s.wall_w),
         nbrs,
         (
-            to(nbrs.idx, cfg.capacity, n),
             to(nbrs.lo, p, n),
             to(nbrs.hi, p, n),
             to(nbrs.wall_p, q, n),
@@ -588,7 +606,6 @@ def empty(n: int, cfg: NeighborConfig, n_walls: int, dtype) -> NeighborList:
     p, q = cfg.pair_capacity, cfg.wall_capacity
     zero = jnp.asarray(0, jnp.int32)
     return NeighborList(
-        idx=jnp.full((cfg.capacity, n), n, jnp.int32),
         lo=jnp.full((p,), n, jnp.int32),
         hi=jnp.full((p,), n, jnp.int32),
         wall_p=jnp.full((q,), n, jnp.int32),
