@@ -64,6 +64,11 @@ class Particles(NamedTuple):
         float32, a tenth of a light contact's overlap).
     mass: ``(N,)`` mass of the dashpots' reduced mass [kg] (the body's for
         aggregate members).
+    rows: ``pos``, ``pos_lo``, ``vel`` and ``spin`` as the ``(N, 3)`` arrays
+        they were split from (:meth:`of`), or ``None``. The compiled kernel
+        (``engine/pair_kernel.py``) reads these: stacking the components back
+        into rows was a copy of each array per step, 30% of the step at 10^6
+        spheres (benchmarks/README.md, "Scale"). The laws read the components.
     """
 
     pos: V3
@@ -73,17 +78,20 @@ class Particles(NamedTuple):
     radius: Array
     mass: Array
     radius_lo: Array
+    rows: tuple[Array, Array, Array, Array] | None = None
 
     @classmethod
     def of(cls, state, vel, spin) -> Particles:
         """The particles of ``state`` moving with ``vel`` and ``spin`` ``(N, 3)``."""
-        pos, lo, v, w = (V3.from_array(a, axis=1) for a in (state.pos, state.pos_lo, vel, spin))
+        rows = (state.pos, state.pos_lo, vel, spin)
+        pos, lo, v, w = (V3.from_array(a, axis=1) for a in rows)
         r_lo = state.radius_lo if state.radius_lo is not None else jnp.zeros_like(state.radius)
-        return cls(pos, lo, v, w, state.radius, state.contact_mass, r_lo)
+        return cls(pos, lo, v, w, state.radius, state.contact_mass, r_lo, rows)
 
     def take(self, k) -> Particles:
-        """The particles at indices ``k`` (any shape); see :func:`_gather_columns`."""
-        leaves, treedef = jax.tree.flatten(self)
+        """The particles at indices ``k`` (any shape; without ``rows``); see
+        :func:`_gather_columns`."""
+        leaves, treedef = jax.tree.flatten(self._replace(rows=None))
         return jax.tree.unflatten(treedef, list(_gather_columns(tuple(leaves), k)))
 
 

@@ -102,9 +102,12 @@ def _contacts(target, ids, extra, model, groups, particles, hist, **attrs):
     """
     dtype = particles.radius.dtype
     n, q = particles.radius.shape[0], hist.twist.shape[0]
-    rows = lambda v: v.stack(axis=1)  # noqa: E731
+    if particles.rows is None:
+        rows = tuple(v.stack(axis=1) for v in particles[:4])
+    else:
+        rows = particles.rows
     operands = (
-        rows(particles.pos), rows(particles.pos_lo), rows(particles.vel), rows(particles.spin),
+        *rows,
         particles.radius, particles.radius_lo, particles.mass,
         *(i.astype(jnp.int32) for i in ids),
         hist.slip.x, hist.slip.y, hist.slip.z, hist.roll.x, hist.roll.y, hist.roll.z, hist.twist,

@@ -222,9 +222,12 @@ def needs_rebuild(
     largest particle speed plus the largest wall speed. Every pair (and
     particle-wall pair) missing from the lists is then farther apart than that.
     """
-    d = displacement(pos.T, nbrs.ref_pos.T, cfg)
+    d = pos - nbrs.ref_pos  # rows, as the state holds them: no transposed copies
+    if cfg.periodic_box is not None:
+        box = jnp.asarray(cfg.periodic_box, d.dtype)
+        d = d - box * jnp.round(d / box)
     limit = jnp.maximum(0.5 * (cfg.skin - reach), 0.0) ** 2
-    moved = jnp.max(jnp.sum(d * d, axis=0)) > limit
+    moved = jnp.max(jnp.sum(d * d, axis=1)) > limit
     if wall_pos.shape[0]:
         moved = moved | (jnp.max(jnp.sum((wall_pos - nbrs.ref_wall) ** 2, axis=1)) > limit)
     return moved
