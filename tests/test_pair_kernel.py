@@ -328,3 +328,39 @@ def test_wall_kernel_under_vmap():
     for i, t in enumerate(times):
         for a, b in zip(jax.tree.leaves(batched), jax.tree.leaves(jax.jit(one)(t)), strict=True):
             np.testing.assert_array_equal(a[i], b)
+
+
+@needs_kernel
+@pytest.mark.parametrize("periodic", [False, True])
+@pytest.mark.parametrize("n", [50, 20000])  # one thread; two halves
+def test_largest_motion_is_the_skin_tests(dtype, periodic, n):
+    """The skin test's two maxima from the kernel are the JAX law's, with the
+    minimum image across the box, under vmap, and NaN when a value is NaN."""
+    from jaxdem.neighbors import lists
+
+    rng = np.random.default_rng(3)
+    box = (0.1, 0.07, 0.05)
+    cfg = _config(16, **({"periodic_box": box} if periodic else {}))
+    ref = jnp.asarray(rng.uniform(0.0, 0.05, (n, 3)), dtype)
+    # some particles moved across the box's faces: a whole box length apart as given
+    step = rng.normal(0.0, 1e-3, (n, 3)) + np.where(rng.random((n, 1)) < 0.1, box, 0.0)
+    pos = ref + jnp.asarray(step, dtype)
+    vel = jnp.asarray(rng.normal(0.0, 0.3, (n, 3)), dtype)
+    want = lists.largest_motion(pos, ref, vel, cfg)
+    got = jax.jit(pair_kernel.largest_motion, static_argnums=3)(pos, ref, vel, cfg)
+    for w, g in zip(want, got, strict=True):
+        assert g.dtype == w.dtype and g.shape == ()
+        np.testing.assert_allclose(g, w, rtol=4 * float(jnp.finfo(dtype).eps))
+    if periodic:  # the image, not the raw difference
+        assert float(got[0]) < 0.01**2 < float(jnp.max(jnp.sum((pos - ref) ** 2, axis=1)))
+    stack = lambda a: jnp.stack([a, 2 * a])  # noqa: E731
+    both = jax.vmap(pair_kernel.largest_motion, (0, 0, 0, None))(
+        stack(pos), stack(ref), stack(vel), cfg
+    )
+    for k in range(2):
+        np.testing.assert_allclose(both[1][k], lists.largest_motion(
+            stack(pos)[k], stack(ref)[k], stack(vel)[k], cfg)[1], rtol=1e-6)  # fmt: skip
+    nan = jnp.asarray(jnp.nan, dtype)
+    moved, _ = pair_kernel.largest_motion(pos.at[n // 2 + 1, 1].set(nan), ref, vel, cfg)
+    _, speed = pair_kernel.largest_motion(pos, ref, vel.at[n - 1, 2].set(nan), cfg)
+    assert np.isnan(float(moved)) and np.isnan(float(speed))

@@ -22,6 +22,7 @@ from ..physics import fusion as _fusion
 from ..physics.bodies import body_sums, member_motion, momentum_of, spin_from_momentum
 from ..physics.contact import ContactHistory
 from ..physics.rigid import quat_rotate, rotate_bodies
+from . import pair_kernel as _kernel
 from .forces import (
     accelerations,
     body_forces,
@@ -75,12 +76,14 @@ def _neighbors_stage(state: State, moved, time, params: Params, system: System):
     pos, pos_lo = moved
     with jax.named_scope("neighbors"):
         wall_pos = params.walls.position(time)
-        speed = jnp.sqrt(jnp.max(jnp.sum(state.vel**2, axis=1)))
+        motion = _kernel.largest_motion if _kernel.enabled() else nb.largest_motion
+        moved_sq, speed_sq = motion(pos, state.nbrs.ref_pos, state.vel, system.neighbors)
+        speed = jnp.sqrt(speed_sq)
         if params.walls.count:
             wall_v = params.walls.velocity(time)
             speed = speed + jnp.sqrt(jnp.max(jnp.sum(wall_v**2, axis=1)))
         reach = speed * params.dt if system.model.onset == "resolved" else 0.0
-        rebuild = nb.needs_rebuild(pos, wall_pos, state.nbrs, system.neighbors, reach)
+        rebuild = nb.needs_rebuild(moved_sq, wall_pos, state.nbrs, system.neighbors, reach)
         keep = (state.nbrs, state.contacts)
         axis = system.ensemble_axis
         if axis is None:

@@ -890,6 +890,90 @@ ffi::Error PairForces(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::Remain
   }
 }
 
+// The skin test's two maxima (jaxdem/neighbors/lists.py, ``largest_motion``):
+// the largest squared displacement of a particle since the lists were built
+// (minimum image when periodic) and the largest squared speed, over rows of
+// positions, reference positions and velocities. XLA's CPU backend reduces the
+// three components of each row in a pass of its own per maximum, at a few
+// nanoseconds per particle; this is one pass, in halves on two threads.
+template <typename E>
+void motion_range(const E* pos, const E* ref, const E* vel, const Options& o, int64_t begin,
+                  int64_t end, E* moved, E* speed) {
+  E m = 0, v = 0;
+  bool nan = false;
+  for (int64_t i = begin; i < end; ++i) {
+    E d2 = 0, v2 = 0;
+    for (int c = 0; c < 3; ++c) {
+      E d = pos[3 * i + c] - ref[3 * i + c];
+      if (o.periodic) {
+        const E box = static_cast<E>(o.box[c]);
+        d = d - box * std::nearbyint(d / box);
+      }
+      d2 = c == 0 ? d * d : d2 + d * d;
+      const E w = vel[3 * i + c];
+      v2 = c == 0 ? w * w : v2 + w * w;
+    }
+    nan = nan || d2 != d2 || v2 != v2;
+    m = std::max(m, d2);
+    v = std::max(v, v2);
+  }
+  const E quiet = std::numeric_limits<E>::quiet_NaN();
+  *moved = nan ? quiet : m;
+  *speed = nan ? quiet : v;
+}
+
+template <typename E>
+ffi::Error RunMotion(const Options& o, ffi::ThreadPool pool, ffi::RemainingArgs args,
+                     ffi::RemainingRets rets) {
+  auto in = [&](size_t i) { return args.get<ffi::AnyBuffer>(i).value(); };
+  auto out = [&](size_t i) { return rets.get<ffi::AnyBuffer>(i).value(); };
+  const auto dims = in(0).dimensions();
+  const int64_t n = dims[dims.size() - 2];
+  const int64_t batch = n == 0 ? 0 : in(0).element_count() / (3 * n);
+  for (int64_t b = 0; b < batch; ++b) {
+    const E* pos = data<E>(in(0)) + b * 3 * n;
+    const E* ref = data<E>(in(1)) + b * 3 * n;
+    const E* vel = data<E>(in(2)) + b * 3 * n;
+    E* moved = data<E>(*out(0)) + b;
+    E* speed = data<E>(*out(1)) + b;
+    if (n < 2 * kThreadedPairs) {
+      motion_range<E>(pos, ref, vel, o, 0, n, moved, speed);
+      continue;
+    }
+    E m2 = 0, v2 = 0;
+    const int64_t mid = n / 2;
+    std::function<void()> first = [&]() { motion_range<E>(pos, ref, vel, o, 0, mid, moved, speed); };
+    std::function<void()> second = [&]() { motion_range<E>(pos, ref, vel, o, mid, n, &m2, &v2); };
+    share<std::function<void()>>(pool, first, second);
+    *moved = nan_max(*moved, m2);
+    *speed = nan_max(*speed, v2);
+  }
+  if (n == 0) {  // no particles: nothing moved (one result per member)
+    const int64_t members = out(0)->element_count();
+    std::fill(data<E>(*out(0)), data<E>(*out(0)) + members, E(0));
+    std::fill(data<E>(*out(1)), data<E>(*out(1)) + members, E(0));
+  }
+  return ffi::Error::Success();
+}
+
+ffi::Error Motion(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::RemainingRets rets,
+                  bool periodic, double box_x, double box_y, double box_z) {
+  if (args.size() != 3 || rets.size() != 2) {
+    return ffi::Error::InvalidArgument("jaxdem motion kernel: expected 3 operands and 2 results");
+  }
+  Options o{0, 0, false, false, false, 1, periodic, {box_x, box_y, box_z}};
+  auto pos = args.get<ffi::AnyBuffer>(0);
+  if (!pos.has_value()) return pos.error();
+  switch (pos->element_type()) {
+    case ffi::DataType::F32:
+      return RunMotion<float>(o, pool, args, rets);
+    case ffi::DataType::F64:
+      return RunMotion<double>(o, pool, args, rets);
+    default:
+      return ffi::Error::InvalidArgument("jaxdem motion kernel: float32 or float64 only");
+  }
+}
+
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemPairForces, PairForces,
@@ -919,3 +1003,13 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemWallForces, WallForces,
                                   .Attr<bool>("twisting")
                                   .Attr<bool>("clip_attractive")
                                   .Attr<int64_t>("groups"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemLargestMotion, Motion,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .RemainingArgs()
+                                  .RemainingRets()
+                                  .Attr<bool>("periodic")
+                                  .Attr<double>("box_x")
+                                  .Attr<double>("box_y")
+                                  .Attr<double>("box_z"));

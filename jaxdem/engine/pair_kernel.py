@@ -35,15 +35,22 @@ import numpy as np
 
 from . import _ffi
 
-__all__ = ["built", "enabled", "usable", "walls_usable", "pair_forces", "wall_forces"]
+__all__ = [
+    "built", "enabled", "usable", "walls_usable", "pair_forces", "wall_forces", "largest_motion",
+]  # fmt: skip
 
-_TARGET, _WALLS = "jaxdem_pair_forces", "jaxdem_wall_forces"
+_TARGET, _WALLS, _MOTION = "jaxdem_pair_forces", "jaxdem_wall_forces", "jaxdem_largest_motion"
 
 
 def built() -> bool:
     """Whether the kernel was built at install time and registered with XLA."""
     return _ffi.register(
-        "_pair_kernel", (("JaxdemPairForces", _TARGET), ("JaxdemWallForces", _WALLS))
+        "_pair_kernel",
+        (
+            ("JaxdemPairForces", _TARGET),
+            ("JaxdemWallForces", _WALLS),
+            ("JaxdemLargestMotion", _MOTION),
+        ),
     )
 
 
@@ -189,3 +196,23 @@ def wall_forces(reference, model, walls, time, dt, particles, nbrs, hist, groups
         return _wall_call(model, groups, wall_rows, dt, particles, nbrs.wall_p, nbrs.wall_w, hist)
 
     return _ffi.with_reference_jvp(kernel, reference, walls, time, dt, particles, nbrs, hist)
+
+
+def largest_motion(pos, ref_pos, vel, cfg):
+    """``neighbors.lists.largest_motion`` in one pass (the skin test, every step).
+
+    Not differentiated: the maxima only decide when the lists are rebuilt and
+    how far they reach, so the inputs' tangents are cut here.
+    """
+    if pos.dtype not in (jnp.float32, jnp.float64):
+        from ..neighbors.lists import largest_motion as law
+
+        return law(pos, ref_pos, vel, cfg)
+    box = (0.0, 0.0, 0.0) if cfg.periodic_box is None else tuple(cfg.periodic_box)
+    scalar = jax.ShapeDtypeStruct((), pos.dtype)
+    rows = (jax.lax.stop_gradient(a) for a in (pos, ref_pos, vel))
+    return jax.ffi.ffi_call(_MOTION, (scalar, scalar), vmap_method="broadcast_all")(
+        *rows,
+        periodic=cfg.periodic_box is not None,
+        box_x=np.float64(box[0]), box_y=np.float64(box[1]), box_z=np.float64(box[2]),
+    )  # fmt: skip

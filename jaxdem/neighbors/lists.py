@@ -46,7 +46,8 @@ from ..physics.contact import ContactHistory
 from ..physics.vec import V3
 
 __all__ = [
-    "NeighborConfig", "NeighborList", "NeighborSearch", "build", "needs_rebuild", "remap_history",
+    "NeighborConfig", "NeighborList", "NeighborSearch", "build", "largest_motion", "needs_rebuild",
+    "remap_history",
 ]  # fmt: skip
 
 _HASH_PRIMES = (73856093, 19349663, 83492791, 49979687)
@@ -211,23 +212,37 @@ def minimum_image(d, cfg: NeighborConfig):
     return d - box * jnp.round(d / box)
 
 
-def needs_rebuild(
-    pos: Array, wall_pos: Array, nbrs: NeighborList, cfg: NeighborConfig, reach=0.0
-) -> Array:
-    """True when a particle or a wall moved more than ``(skin - reach) / 2`` since the build.
+def largest_motion(pos: Array, ref_pos: Array, vel: Array, cfg: NeighborConfig):
+    """The largest squared displacement since the build and the largest squared speed.
 
-    ``reach`` [m] is how far ahead of touching a pair must already be listed:
-    the contact law acts from half a step's normal travel before contact
-    (``ContactModel.onset="resolved"``), so the step passes ``dt`` times the
-    largest particle speed plus the largest wall speed. Every pair (and
-    particle-wall pair) missing from the lists is then farther apart than that.
+    ``pos``, ``ref_pos``, ``vel`` ``(N, 3)``; the displacement is the minimum
+    image when periodic. Both maxima are NaN if any value is.
+    ``jaxdem/engine/pair_kernel.py`` computes the same in one pass on the CPU.
     """
-    d = pos - nbrs.ref_pos  # rows, as the state holds them: no transposed copies
+    d = pos - ref_pos  # rows, as the state holds them: no transposed copies
     if cfg.periodic_box is not None:
         box = jnp.asarray(cfg.periodic_box, d.dtype)
         d = d - box * jnp.round(d / box)
+    return jnp.max(jnp.sum(d * d, axis=1), initial=0.0), jnp.max(
+        jnp.sum(vel * vel, axis=1), initial=0.0
+    )
+
+
+def needs_rebuild(
+    moved_sq, wall_pos: Array, nbrs: NeighborList, cfg: NeighborConfig, reach=0.0
+) -> Array:
+    """True when a particle or a wall moved more than ``(skin - reach) / 2`` since the build.
+
+    ``moved_sq`` is the particles' largest squared displacement since the
+    build (:func:`largest_motion`). ``reach`` [m] is how far ahead of touching
+    a pair must already be listed: the contact law acts from half a step's
+    normal travel before contact (``ContactModel.onset="resolved"``), so the
+    step passes ``dt`` times the largest particle speed plus the largest wall
+    speed. Every pair (and particle-wall pair) missing from the lists is then
+    farther apart than that.
+    """
     limit = jnp.maximum(0.5 * (cfg.skin - reach), 0.0) ** 2
-    moved = jnp.max(jnp.sum(d * d, axis=1)) > limit
+    moved = moved_sq > limit
     if wall_pos.shape[0]:
         moved = moved | (jnp.max(jnp.sum((wall_pos - nbrs.ref_wall) ** 2, axis=1)) > limit)
     return moved
