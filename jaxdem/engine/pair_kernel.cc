@@ -513,15 +513,6 @@ struct Member {
   E* worst;
 };
 
-// Sums of the second half of a member's list, added to the first half's last.
-template <typename E>
-struct Half {
-  std::vector<E> ft;
-  std::vector<int32_t> count;
-  std::vector<E> worst;
-  Half(int64_t n, int64_t groups) : ft(6 * n, E(0)), count(groups, 0), worst(groups, E(0)) {}
-};
-
 template <typename E>
 using PairsFn = void (*)(const Options&, const Inputs<E>&, int64_t, int64_t, E* const*,
                          int32_t*, E*);
@@ -537,8 +528,9 @@ using Range = std::function<void(int64_t, int64_t, E* const*, int32_t*, E*)>;
 // results, the second into ``half``, added in a fixed order. The halves run on
 // two threads (``pool``) or one; the bits are the same.
 template <typename E>
-void halves(int64_t n, int64_t groups, int64_t q, int64_t listed, E* const* ft, int32_t* count,
-            E* worst, const Range<E>& range, ffi::ThreadPool* pool) {
+void halves(int64_t n, int64_t groups, int64_t q, int64_t listed, const int32_t* ends,
+            const int32_t* other_ends, E* const* ft, int32_t* count, E* worst,
+            const Range<E>& range, ffi::ThreadPool* pool) {
   for (int k = 0; k < 6; ++k) std::memset(ft[k], 0, sizeof(E) * n);
   std::fill(count, count + groups, 0);
   std::fill(worst, worst + groups, E(0));
@@ -547,12 +539,28 @@ void halves(int64_t n, int64_t groups, int64_t q, int64_t listed, E* const* ft, 
     return;
   }
   const int64_t split = std::min(q, (listed / 2 + kBlock - 1) / kBlock * kBlock);
-  auto half = std::make_shared<Half<E>>(n, groups);
+  // The second half touches the particles from ``from`` on (the smallest
+  // index among its entries' ends; the lists run particle by particle, so about
+  // the second half of the particles): only their rows are zeroed and added.
+  int64_t from = n;
+  for (int64_t j = split; j < q; ++j) {
+    from = std::min<int64_t>(from, ends[j]);
+    if (other_ends != nullptr) from = std::min<int64_t>(from, other_ends[j]);
+  }
+  from = std::clamp<int64_t>(from, 0, n);
+  // Uninitialised: only the rows zeroed here are ever touched (no six fresh
+  // columns of n zeroed and faulted in on every call).
+  std::unique_ptr<E[]> store(new E[6 * n]);
+  E* hft[6];
+  for (int k = 0; k < 6; ++k) {
+    hft[k] = store.get() + k * n;
+    std::memset(hft[k] + from, 0, sizeof(E) * (n - from));
+  }
+  std::vector<int32_t> hcount(groups, 0);
+  std::vector<E> hworst(groups, E(0));
   auto first = [&]() { range(0, split, ft, count, worst); };
-  std::function<void()> second = [range, split, q, half, n]() {
-    E* hft[6];
-    for (int k = 0; k < 6; ++k) hft[k] = half->ft.data() + k * n;
-    range(split, q, hft, half->count.data(), half->worst.data());
+  std::function<void()> second = [&range, split, q, &hft, &hcount, &hworst]() {
+    range(split, q, hft, hcount.data(), hworst.data());
   };
   if (pool != nullptr) {
     share<std::function<void()>>(*pool, std::function<void()>(first), second);
@@ -561,12 +569,11 @@ void halves(int64_t n, int64_t groups, int64_t q, int64_t listed, E* const* ft, 
     second();
   }
   for (int k = 0; k < 6; ++k) {
-    const E* h = half->ft.data() + k * n;
-    for (int64_t i = 0; i < n; ++i) ft[k][i] += h[i];
+    for (int64_t i = from; i < n; ++i) ft[k][i] += hft[k][i];
   }
   for (int64_t k = 0; k < groups; ++k) {
-    count[k] += half->count[k];
-    worst[k] = nan_max(worst[k], half->worst[k]);
+    count[k] += hcount[k];
+    worst[k] = nan_max(worst[k], hworst[k]);
   }
 }
 
@@ -579,7 +586,8 @@ void member(const Options& o, PairsFn<E> run, const Member<E>& m, ffi::ThreadPoo
   const Range<E> range = [o, run, x](int64_t b, int64_t e, E* const* ft, int32_t* c, E* w) {
     run(o, x, b, e, ft, c, w);
   };
-  halves<E>(n, o.groups, m.p_count, listed, m.ft, m.count, m.worst, range, pool);
+  halves<E>(n, o.groups, m.p_count, listed, m.x.lo_id, m.x.hi_id, m.ft, m.count, m.worst, range,
+            pool);
 }
 
 // A batch of members (vmap): one member on the calling thread with its list in
@@ -805,7 +813,7 @@ void wall_member(const Options& o, WallsFn<E> run, const WallMember<E>& x,
   const Range<E> range = [o, run, x](int64_t b, int64_t e, E* const* ft, int32_t* c, E* w) {
     run(o, x, b, e, ft, c, w);
   };
-  halves<E>(x.n, o.groups, x.q, listed, x.ft, x.count, x.worst, range, pool);
+  halves<E>(x.n, o.groups, x.q, listed, x.wall_p, nullptr, x.ft, x.count, x.worst, range, pool);
 }
 
 template <typename E>
