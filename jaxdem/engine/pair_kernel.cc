@@ -1,6 +1,7 @@
 // The contact forces of jaxdem/engine/forces.py (``pair_forces`` and
 // ``wall_forces``) as one loop over the pair list and one over the
-// particle-wall list, registered with XLA through its FFI (jax.ffi).
+// particle-wall list, registered with XLA through its FFI (jax.ffi); and the
+// skin test's two maxima (``largest_motion``, at the end of this file).
 //
 // The same arithmetic as the JAX law (jaxdem/physics/contact.py, the pair
 // geometry of jaxdem/engine/forces.py and the float pairs of

@@ -20,8 +20,13 @@ the forward pass on the CPU when it was built; the JAX law remains:
   reverse mode follow the trajectory of the forward run, and a checkpointed
   gradient's forward sweep runs the kernel alone.
 
+The same library holds the skin test's two maxima (:func:`largest_motion`,
+whose law is ``neighbors.lists.largest_motion``), one pass over the rows
+where XLA makes two and a transpose.
+
 Set ``JAXDEM_PAIR_KERNEL=0`` before the first step is traced to use the JAX
-law everywhere, pairs and walls (:func:`enabled` reads it at trace time).
+law everywhere, pairs, walls and the skin test (:func:`enabled` reads it at
+trace time).
 Under ``vmap`` one call evaluates every member (``vmap_method="broadcast_all"``),
 the members shared between two threads, each member's sums as in a call of
 its own.
