@@ -26,6 +26,7 @@
 #include <functional>
 #include <limits>
 #include <memory>
+#include <string>
 #include <thread>
 #include <vector>
 
@@ -858,6 +859,22 @@ ffi::Error RunWalls(const Options& o, ffi::ThreadPool pool, ffi::RemainingArgs a
   return ffi::Error::Success();
 }
 
+// A handler's body at the element type of its first operand: ``run(E{})``
+// with E = float or double (``what`` names the kernel in the error otherwise).
+template <typename Run>
+ffi::Error by_dtype(const ffi::RemainingArgs& args, const char* what, Run run) {
+  auto first = args.get<ffi::AnyBuffer>(0);
+  if (!first.has_value()) return first.error();
+  switch (first->element_type()) {
+    case ffi::DataType::F32:
+      return run(float{});
+    case ffi::DataType::F64:
+      return run(double{});
+    default:
+      return ffi::Error::InvalidArgument(std::string(what) + ": float32 or float64 only");
+  }
+}
+
 ffi::Error WallForces(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::RemainingRets rets,
                       int32_t friction,
                       int32_t onset, bool rolling, bool twisting, bool clip_attractive,
@@ -866,16 +883,9 @@ ffi::Error WallForces(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::Remain
     return ffi::Error::InvalidArgument("jaxdem wall kernel: expected 21 operands and 15 results");
   }
   Options o{friction, onset, rolling, twisting, clip_attractive, groups, false, {0, 0, 0}};
-  auto pos = args.get<ffi::AnyBuffer>(0);
-  if (!pos.has_value()) return pos.error();
-  switch (pos->element_type()) {
-    case ffi::DataType::F32:
-      return RunWalls<float>(o, pool, args, rets);
-    case ffi::DataType::F64:
-      return RunWalls<double>(o, pool, args, rets);
-    default:
-      return ffi::Error::InvalidArgument("jaxdem wall kernel: float32 or float64 only");
-  }
+  return by_dtype(args, "jaxdem wall kernel", [&](auto e) {
+    return RunWalls<decltype(e)>(o, pool, args, rets);
+  });
 }
 
 ffi::Error PairForces(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::RemainingRets rets,
@@ -887,16 +897,9 @@ ffi::Error PairForces(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::Remain
   }
   Options o{friction, onset, rolling, twisting, clip_attractive, groups, periodic,
             {box_x, box_y, box_z}};
-  auto pos = args.get<ffi::AnyBuffer>(0);
-  if (!pos.has_value()) return pos.error();
-  switch (pos->element_type()) {
-    case ffi::DataType::F32:
-      return Run<float>(o, pool, args, rets);
-    case ffi::DataType::F64:
-      return Run<double>(o, pool, args, rets);
-    default:
-      return ffi::Error::InvalidArgument("jaxdem pair kernel: float32 or float64 only");
-  }
+  return by_dtype(args, "jaxdem pair kernel", [&](auto e) {
+    return Run<decltype(e)>(o, pool, args, rets);
+  });
 }
 
 // The skin test's two maxima (jaxdem/neighbors/lists.py, ``largest_motion``):
@@ -971,16 +974,9 @@ ffi::Error Motion(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::RemainingR
     return ffi::Error::InvalidArgument("jaxdem motion kernel: expected 3 operands and 2 results");
   }
   Options o{0, 0, false, false, false, 1, periodic, {box_x, box_y, box_z}};
-  auto pos = args.get<ffi::AnyBuffer>(0);
-  if (!pos.has_value()) return pos.error();
-  switch (pos->element_type()) {
-    case ffi::DataType::F32:
-      return RunMotion<float>(o, pool, args, rets);
-    case ffi::DataType::F64:
-      return RunMotion<double>(o, pool, args, rets);
-    default:
-      return ffi::Error::InvalidArgument("jaxdem motion kernel: float32 or float64 only");
-  }
+  return by_dtype(args, "jaxdem motion kernel", [&](auto e) {
+    return RunMotion<decltype(e)>(o, pool, args, rets);
+  });
 }
 
 }  // namespace
