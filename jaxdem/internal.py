@@ -16,7 +16,9 @@ instead of from private modules (``tests/test_architecture.py`` checks).
   ``gravity_tree`` (:mod:`jaxdem.gravity.tree`: ``build_plan``, ``evaluate``
   and its ``DEFAULT_*`` settings).
 - Rigid aggregates (:mod:`jaxdem.physics.bodies`, :mod:`jaxdem.physics.rigid`):
-  ``body_sums``, ``member_motion``, ``naive_member_search`` (the search
+  ``body_sums``, ``member_motion`` (as the step evaluates them: by the compiled
+  kernel of :mod:`jaxdem.engine.body_kernel` where it applies),
+  ``naive_member_search`` (the search
   baseline the segment sums are measured against), ``rotate_bodies``,
   ``RotationSolver``, ``quat_rotate``.
 - Neighbour lists (:mod:`jaxdem.neighbors.lists`): ``build_neighbors``,
@@ -29,6 +31,7 @@ instead of from private modules (``tests/test_architecture.py`` checks).
 
 from __future__ import annotations
 
+from .engine.body_kernel import body_sums, member_motion
 from .engine.forces import accelerations, contact_forces, gravity_field
 from .engine.heap import release_freed
 from .engine.runner import _scan, _specialized
@@ -36,7 +39,7 @@ from .gravity import tree as gravity_tree
 from .gravity.field import gravity_accelerations
 from .neighbors.lists import build as build_neighbors
 from .neighbors.lists import remap_history
-from .physics.bodies import body_sums, member_motion, naive_member_search
+from .physics.bodies import naive_member_search
 from .physics.rigid import RotationSolver, quat_rotate, rotate_bodies
 from .scenarios._base import get_scenario
 from .scenarios._experiments import mean_and_stderr

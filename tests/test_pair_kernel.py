@@ -207,7 +207,7 @@ def test_switched_off_and_on(monkeypatch):
     assert not pair_kernel.usable(wall_material, particles)
 
 
-def _pile(dtype):
+def _pile(dtype, body_ids=None):
     rng = np.random.default_rng(3)
     n = 600
     side = 9
@@ -217,20 +217,24 @@ def _pile(dtype):
     return jd.Simulation.create(
         pos, 0.0025, density=2500.0, velocities=rng.normal(0, 0.05, (n, 3)), material=mat,
         walls=jd.box((0.0, 0.0, 0.0), (0.047, 0.047, 0.2), mat), gravity=(0.0, 0.0, -9.81),
-        dt=2e-5, dtype=dtype,
+        dt=2e-5, body_ids=body_ids, dtype=dtype,
     )  # fmt: skip
 
 
 @needs_kernel
-def test_a_run_follows_the_jax_law(dtype, monkeypatch):
-    """300 steps of a pile settling in a box, with the kernel and with the JAX law."""
+@pytest.mark.parametrize("grains", ["spheres", "pairs"])
+def test_a_run_follows_the_jax_law(dtype, grains, monkeypatch):
+    """A pile settling in a box, with the kernels and with the JAX law: 300 steps of
+    spheres, 100 of rigid pairs of them (the member and body-sum kernels; the pile
+    of pairs amplifies round-off faster: 2.5e-3 of the largest speed after 300
+    steps with the pair kernel alone)."""
     dtype = str(jnp.dtype(dtype))
-    sim = _pile(dtype)
+    sim = _pile(dtype, None if grains == "spheres" else np.arange(600) // 2)
     runs = {}
     for flag in ("1", "0"):
         monkeypatch.setenv("JAXDEM_PAIR_KERNEL", flag)
         jax.clear_caches()  # the switch is read when the step is traced
-        runs[flag] = sim.run(300).state
+        runs[flag] = sim.run(300 if grains == "spheres" else 100).state
     a, b = runs["1"], runs["0"]
     assert int(a.diagnostics.n_pair_contacts) == int(b.diagnostics.n_pair_contacts) > 50
     scale = float(jnp.max(jnp.abs(b.vel)))
@@ -364,3 +368,78 @@ def test_largest_motion_is_the_skin_tests(dtype, periodic, n):
     moved, _ = pair_kernel.largest_motion(pos.at[n // 2 + 1, 1].set(nan), ref, vel, cfg)
     _, speed = pair_kernel.largest_motion(pos, ref, vel.at[n - 1, 2].set(nan), cfg)
     assert np.isnan(float(moved)) and np.isnan(float(speed))
+
+
+def _bodies_case(dtype, n_bodies=300, n=2400, seed=5):
+    """Bodies in random poses and members with random body ids (not sorted)."""
+    from jaxdem.physics.bodies import Bodies
+
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(n_bodies, 4))
+    as_ = lambda a: jnp.asarray(a, dtype)  # noqa: E731
+    bodies = Bodies(
+        com=as_(rng.uniform(0.0, 0.1, (n_bodies, 3))),
+        com_lo=as_(rng.normal(0.0, 1e-10, (n_bodies, 3))),
+        vel=as_(rng.normal(0.0, 0.1, (n_bodies, 3))),
+        quat=as_(q / np.linalg.norm(q, axis=1, keepdims=True)),
+        w_body=as_(np.zeros((n_bodies, 3))), mass=as_(np.ones(n_bodies)),
+        inertia=as_(np.ones((n_bodies, 3))), force=as_(np.zeros((n_bodies, 3))),
+        torque=as_(np.zeros((n_bodies, 3))), offsets=as_(rng.normal(0.0, 2e-3, (n, 3))),
+    )  # fmt: skip
+    body = jnp.asarray(rng.integers(0, n_bodies, n), jnp.int32)
+    spin = as_(rng.normal(0.0, 5.0, (n_bodies, 3)))
+    force, torque = as_(rng.normal(size=(n, 3))), as_(rng.normal(0.0, 1e-3, (n, 3)))
+    return bodies, body, spin, force, torque
+
+
+@needs_kernel
+def test_body_kernels_match_the_jax_functions(dtype):
+    """The member broadcasts and body sums of ``engine/body_kernel.py`` against
+    ``physics.bodies``: values to round-off, under vmap per member, derivatives the
+    JAX functions'."""
+    from jaxdem.engine import body_kernel
+    from jaxdem.physics import bodies as law
+
+    dtype = str(jnp.dtype(dtype))
+    b, body, spin, force, torque = _bodies_case(dtype)
+    tol = TOL[dtype]
+
+    def move(fn, com, quat):
+        return fn(b, body, com, b.vel, quat, spin)
+
+    got = jax.jit(lambda c, q: move(body_kernel.member_motion, c, q))(b.com, b.quat)
+    want = move(law.member_motion, b.com, b.quat)
+    wide = lambda a: np.asarray(a, np.float64)  # noqa: E731
+    pair = lambda p: wide(p[0]) + wide(p[1])  # noqa: E731  # a float pair's value
+    np.testing.assert_allclose(pair(got[0]), pair(want[0]), rtol=0, atol=tol * 0.1)
+    for g, w in zip(got[1:], want[1:], strict=True):
+        assert g.shape == w.shape == (body.shape[0], 3) and g.dtype == w.dtype
+        np.testing.assert_allclose(g, w, rtol=0, atol=tol * float(jnp.max(jnp.abs(w))))
+    # the pair is the centre (with its low part, below float32's ulp) plus the arm
+    arm = got[3]
+    centre = wide(b.com)[body] + wide(b.com_lo)[body]
+    np.testing.assert_allclose(pair(got[0]) - wide(arm), centre, rtol=0, atol=1e-14)
+    sums = jax.jit(lambda f, t: body_kernel.body_sums(f, t, arm, body, b.count))(force, torque)
+    for g, w in zip(sums, law.body_sums(force, torque, arm, body, b.count), strict=True):
+        np.testing.assert_allclose(g, w, rtol=0, atol=tol * float(jnp.max(jnp.abs(w))))
+
+    def outcome(mod, com, quat, f):
+        (p, p_lo), v, w, a = move(mod.member_motion, com, quat)
+        f_b, t_b = mod.body_sums(f, torque, a, body, b.count)
+        return jnp.sum(p * v) + jnp.sum(w * a) + jnp.sum(f_b * t_b) + jnp.sum(p_lo)
+
+    args = (b.com, b.quat, force)
+    g_kernel = jax.grad(lambda *a: outcome(body_kernel, *a), argnums=(0, 1, 2))(*args)
+    g_law = jax.grad(lambda *a: outcome(law, *a), argnums=(0, 1, 2))(*args)
+    _assert_close(g_law, g_kernel, tol)
+    tangent = tuple(jnp.ones_like(a) for a in args)
+    _, t_kernel = jax.jvp(lambda *a: outcome(body_kernel, *a), args, tangent)
+    _, t_law = jax.jvp(lambda *a: outcome(law, *a), args, tangent)
+    _assert_close(t_law, t_kernel, tol)
+    # vmap: one call over the members of a batch, each as in a call of its own
+    scales = jnp.asarray([0.5, 2.0], dtype)
+    batched = jax.vmap(lambda s: outcome(body_kernel, b.com * s, b.quat, force * s))(scales)
+    for i, s in enumerate(scales):
+        np.testing.assert_allclose(
+            batched[i], outcome(body_kernel, b.com * s, b.quat, force * s), rtol=tol
+        )

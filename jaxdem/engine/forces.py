@@ -38,12 +38,12 @@ from ..neighbors.lists import NeighborConfig, NeighborList, group_of, minimum_im
 from ..physics import floatpair as fp
 from ..physics import fusion as _fusion
 from ..physics import vec as V
-from ..physics.bodies import body_sums
 from ..physics.contact import ContactGeometry, ContactHistory, ContactModel, contact_law
 from ..physics.material import Material
 from ..physics.vec import V3
 from ..physics.walls import Walls
 from . import pair_kernel as _kernel
+from .body_kernel import body_sums
 from .state import Contacts, Diagnostics, State
 from .system import Params, System
 

@@ -19,10 +19,11 @@ from ..gravity.field import point_mass_accelerations
 from ..neighbors import lists as nb
 from ..physics import floatpair as fp
 from ..physics import fusion as _fusion
-from ..physics.bodies import body_sums, member_motion, momentum_of, spin_from_momentum
+from ..physics.bodies import momentum_of, spin_from_momentum
 from ..physics.contact import ContactHistory
 from ..physics.rigid import quat_rotate, rotate_bodies
 from . import pair_kernel as _kernel
+from .body_kernel import body_sums, member_motion
 from .forces import (
     accelerations,
     body_forces,

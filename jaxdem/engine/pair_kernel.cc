@@ -1,7 +1,8 @@
 // The contact forces of jaxdem/engine/forces.py (``pair_forces`` and
 // ``wall_forces``) as one loop over the pair list and one over the
 // particle-wall list, registered with XLA through its FFI (jax.ffi); and the
-// skin test's two maxima (``largest_motion``, at the end of this file).
+// skin test's two maxima (``largest_motion``); and the member broadcasts and body
+// sums of rigid aggregates (``member_motion``, ``body_sums``), at the end of this file.
 //
 // The same arithmetic as the JAX law (jaxdem/physics/contact.py, the pair
 // geometry of jaxdem/engine/forces.py and the float pairs of
@@ -979,6 +980,124 @@ ffi::Error Motion(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::RemainingR
   });
 }
 
+// The member broadcasts and body sums of rigid aggregates (jaxdem/physics/bodies.py,
+// ``member_motion`` and ``body_sums``; wrapped by jaxdem/engine/body_kernel.py).
+// XLA's CPU backend evaluates them as a dozen gathers, crosses and a scatter over
+// the members, each its own loop; here each is one pass over the members.
+//
+// member_motion: operands com, com_lo, vel, spin (B, 3), quat (B, 4), offsets
+// (N, 3), body (N,); results pos, pos_lo, vel, spin and the lever arm, all (N, 3).
+template <typename E>
+void members_move(int64_t n, int64_t nb, const E* com, const E* com_lo, const E* vel,
+                  const E* spin, const E* quat, const E* offsets, const int32_t* body, E* pos,
+                  E* pos_lo, E* v_out, E* w_out, E* arm_out) {
+  for (int64_t i = 0; i < n; ++i) {
+    // an id out of range reads its body as zeros (a gather's fill is not defined;
+    // the ids come from Simulation.create, always in range)
+    const int64_t b = std::clamp<int64_t>(body[i], 0, nb - 1);
+    const E* q = quat + 4 * b;
+    const E* d = offsets + 3 * i;
+    // rigid.quat_rotate: t = 2 u x d; arm = d + w t + u x t
+    const E t[3] = {2 * (q[2] * d[2] - q[3] * d[1]), 2 * (q[3] * d[0] - q[1] * d[2]),
+                    2 * (q[1] * d[1] - q[2] * d[0])};
+    const E arm[3] = {d[0] + q[0] * t[0] + (q[2] * t[2] - q[3] * t[1]),
+                      d[1] + q[0] * t[1] + (q[3] * t[0] - q[1] * t[2]),
+                      d[2] + q[0] * t[2] + (q[1] * t[1] - q[2] * t[0])};
+    const E* w = spin + 3 * b;
+    const E cw[3] = {w[1] * arm[2] - w[2] * arm[1], w[2] * arm[0] - w[0] * arm[2],
+                     w[0] * arm[1] - w[1] * arm[0]};
+    for (int c = 0; c < 3; ++c) {
+      // floatpair: two_sum(com, arm), then fast_two_sum(hi, err + com_lo)
+      const E a = com[3 * b + c], s = a + arm[c], bv = s - a;
+      const E err = (a - (s - bv)) + (arm[c] - bv);
+      const E lo = err + com_lo[3 * b + c], p = s + lo;
+      pos[3 * i + c] = p;
+      pos_lo[3 * i + c] = lo - (p - s);
+      v_out[3 * i + c] = vel[3 * b + c] + cw[c];
+      w_out[3 * i + c] = w[c];
+      arm_out[3 * i + c] = arm[c];
+    }
+  }
+}
+
+// body_sums: operands force, torque, arm (N, 3), body (N,); results the net force
+// and the torque about the centre of mass, (B, 3) each (ids out of range dropped,
+// as jax.ops.segment_sum drops them), summed member by member.
+template <typename E>
+void members_sum(int64_t n, int64_t nb, const E* force, const E* torque, const E* arm,
+                 const int32_t* body, E* f_out, E* t_out) {
+  std::fill(f_out, f_out + 3 * nb, E(0));
+  std::fill(t_out, t_out + 3 * nb, E(0));
+  for (int64_t i = 0; i < n; ++i) {
+    const int64_t b = body[i];
+    if (b < 0 || b >= nb) continue;
+    const E* f = force + 3 * i;
+    const E* r = arm + 3 * i;
+    const E c[3] = {r[1] * f[2] - r[2] * f[1], r[2] * f[0] - r[0] * f[2],
+                    r[0] * f[1] - r[1] * f[0]};
+    for (int k = 0; k < 3; ++k) {
+      f_out[3 * b + k] += f[k];
+      t_out[3 * b + k] += c[k] + torque[3 * i + k];
+    }
+  }
+}
+
+// Under vmap every operand and result has a leading batch axis
+// (vmap_method="broadcast_all"); members are evaluated one after another.
+template <typename E>
+ffi::Error RunMemberMotion(ffi::RemainingArgs args, ffi::RemainingRets rets) {
+  auto in = [&](size_t i) { return args.get<ffi::AnyBuffer>(i).value(); };
+  auto out = [&](size_t i) { return rets.get<ffi::AnyBuffer>(i).value(); };
+  const auto dims = in(6).dimensions();  // body ids: (N,) or (batch, N)
+  const int64_t n = dims[dims.size() - 1];
+  const int64_t batch = dims.size() == 2 ? dims[0] : 1;
+  const int64_t nb = batch == 0 ? 0 : in(0).element_count() / batch / 3;
+  if (nb == 0) return ffi::Error::InvalidArgument("jaxdem member kernel: no bodies");
+  for (int64_t k = 0; k < batch; ++k) {
+    members_move<E>(n, nb, data<E>(in(0)) + k * 3 * nb, data<E>(in(1)) + k * 3 * nb,
+                    data<E>(in(2)) + k * 3 * nb, data<E>(in(3)) + k * 3 * nb,
+                    data<E>(in(4)) + k * 4 * nb, data<E>(in(5)) + k * 3 * n,
+                    data<int32_t>(in(6)) + k * n, data<E>(*out(0)) + k * 3 * n,
+                    data<E>(*out(1)) + k * 3 * n, data<E>(*out(2)) + k * 3 * n,
+                    data<E>(*out(3)) + k * 3 * n, data<E>(*out(4)) + k * 3 * n);
+  }
+  return ffi::Error::Success();
+}
+
+template <typename E>
+ffi::Error RunBodySums(ffi::RemainingArgs args, ffi::RemainingRets rets) {
+  auto in = [&](size_t i) { return args.get<ffi::AnyBuffer>(i).value(); };
+  auto out = [&](size_t i) { return rets.get<ffi::AnyBuffer>(i).value(); };
+  const auto dims = in(3).dimensions();  // body ids: (N,) or (batch, N)
+  const int64_t n = dims[dims.size() - 1];
+  const int64_t batch = dims.size() == 2 ? dims[0] : 1;
+  const int64_t nb = batch == 0 ? 0 : out(0)->element_count() / batch / 3;
+  for (int64_t k = 0; k < batch; ++k) {
+    members_sum<E>(n, nb, data<E>(in(0)) + k * 3 * n, data<E>(in(1)) + k * 3 * n,
+                   data<E>(in(2)) + k * 3 * n, data<int32_t>(in(3)) + k * n,
+                   data<E>(*out(0)) + k * 3 * nb, data<E>(*out(1)) + k * 3 * nb);
+  }
+  return ffi::Error::Success();
+}
+
+ffi::Error MemberMotion(ffi::RemainingArgs args, ffi::RemainingRets rets) {
+  if (args.size() != 7 || rets.size() != 5) {
+    return ffi::Error::InvalidArgument("jaxdem member kernel: expected 7 operands and 5 results");
+  }
+  return by_dtype(args, "jaxdem member kernel", [&](auto e) {
+    return RunMemberMotion<decltype(e)>(args, rets);
+  });
+}
+
+ffi::Error BodySums(ffi::RemainingArgs args, ffi::RemainingRets rets) {
+  if (args.size() != 4 || rets.size() != 2) {
+    return ffi::Error::InvalidArgument("jaxdem body-sum kernel: expected 4 operands and 2 results");
+  }
+  return by_dtype(args, "jaxdem body-sum kernel", [&](auto e) {
+    return RunBodySums<decltype(e)>(args, rets);
+  });
+}
+
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemPairForces, PairForces,
@@ -1018,3 +1137,9 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemLargestMotion, Motion,
                                   .Attr<double>("box_x")
                                   .Attr<double>("box_y")
                                   .Attr<double>("box_z"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemMemberMotion, MemberMotion,
+                              ffi::Ffi::Bind().RemainingArgs().RemainingRets());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemBodySums, BodySums,
+                              ffi::Ffi::Bind().RemainingArgs().RemainingRets());

@@ -17,8 +17,8 @@ import dataclasses
 import jax.numpy as jnp
 from jax import Array
 
-from ..physics.bodies import member_motion
 from ..physics.rigid import quat_rotate_inverse
+from .body_kernel import member_motion
 from .state import State
 
 __all__ = ["pile_frame", "spin_up_kick"]
