@@ -147,7 +147,10 @@ def _step_bodies(state: State, params: Params, system: System, field_step) -> St
     bodies = dataclasses.replace(
         b, com=com, com_lo=com_lo, vel=vel, quat=quat, w_body=w_body, force=force, torque=torque
     )
-    _, v_i, w_i, _ = member_motion(b, state.body, com, vel, quat, quat_rotate(quat, w_body))
+    # the members' motion at the end of the step: the orientation, so the lever
+    # arms, are those the forces were evaluated with (one gather-and-cross loop)
+    w_i = quat_rotate(quat, w_body)[state.body]
+    v_i = vel[state.body] + jnp.cross(w_i, arm)
     return dataclasses.replace(
         moved,
         vel=v_i,

@@ -991,31 +991,59 @@ template <typename E>
 void members_move(int64_t n, int64_t nb, const E* com, const E* com_lo, const E* vel,
                   const E* spin, const E* quat, const E* offsets, const int32_t* body, E* pos,
                   E* pos_lo, E* v_out, E* w_out, E* arm_out) {
-  for (int64_t i = 0; i < n; ++i) {
-    // an id out of range reads its body as zeros (a gather's fill is not defined;
-    // the ids come from Simulation.create, always in range)
-    const int64_t b = std::clamp<int64_t>(body[i], 0, nb - 1);
-    const E* q = quat + 4 * b;
-    const E* d = offsets + 3 * i;
-    // rigid.quat_rotate: t = 2 u x d; arm = d + w t + u x t
-    const E t[3] = {2 * (q[2] * d[2] - q[3] * d[1]), 2 * (q[3] * d[0] - q[1] * d[2]),
-                    2 * (q[1] * d[1] - q[2] * d[0])};
-    const E arm[3] = {d[0] + q[0] * t[0] + (q[2] * t[2] - q[3] * t[1]),
-                      d[1] + q[0] * t[1] + (q[3] * t[0] - q[1] * t[2]),
-                      d[2] + q[0] * t[2] + (q[1] * t[1] - q[2] * t[0])};
-    const E* w = spin + 3 * b;
-    const E cw[3] = {w[1] * arm[2] - w[2] * arm[1], w[2] * arm[0] - w[0] * arm[2],
-                     w[0] * arm[1] - w[1] * arm[0]};
-    for (int c = 0; c < 3; ++c) {
-      // floatpair: two_sum(com, arm), then fast_two_sum(hi, err + com_lo)
-      const E a = com[3 * b + c], s = a + arm[c], bv = s - a;
-      const E err = (a - (s - bv)) + (arm[c] - bv);
-      const E lo = err + com_lo[3 * b + c], p = s + lo;
-      pos[3 * i + c] = p;
-      pos_lo[3 * i + c] = lo - (p - s);
-      v_out[3 * i + c] = vel[3 * b + c] + cw[c];
-      w_out[3 * i + c] = w[c];
-      arm_out[3 * i + c] = arm[c];
+  // kBlock members at a time, as the pairs: their bodies' rows gathered into
+  // columns, the arithmetic on vectors of kLanes, the results scattered back to
+  // rows (a vector read right after the scalar writes it spans would stall)
+  using S = typename Lanes<E>::type;
+  alignas(64) E in[19][kBlock];  // com, com_lo, vel, spin, quat (4), offset
+  alignas(64) E res[15][kBlock];  // pos, pos_lo, vel, spin, arm
+  for (int64_t i0 = 0; i0 < n; i0 += kBlock) {
+    const int m = static_cast<int>(std::min<int64_t>(kBlock, n - i0));
+    for (int j = 0; j < kBlock; ++j) {
+      const int64_t i = i0 + std::min(j, m - 1);  // past the end: the last member again
+      // an id out of range reads the nearest body (the ids come from
+      // Simulation.create and are always in range)
+      const int64_t b = std::clamp<int64_t>(body[i], 0, nb - 1);
+      for (int c = 0; c < 3; ++c) {
+        in[c][j] = com[3 * b + c];
+        in[3 + c][j] = com_lo[3 * b + c];
+        in[6 + c][j] = vel[3 * b + c];
+        in[9 + c][j] = spin[3 * b + c];
+        in[16 + c][j] = offsets[3 * i + c];
+      }
+      for (int c = 0; c < 4; ++c) in[12 + c][j] = quat[4 * b + c];
+    }
+    for (int j = 0; j < kBlock; j += kLanes) {
+      auto row = [&](int k) {
+        return V<S>{load<S>(&in[k][j]), load<S>(&in[k + 1][j]), load<S>(&in[k + 2][j])};
+      };
+      const S qw = load<S>(&in[12][j]);
+      const V<S> u = row(13), d = row(16), w = row(9);
+      // rigid.quat_rotate: t = 2 u x d; arm = d + w t + u x t
+      const V<S> t = cross(u, d) * splat<S>(2);
+      const V<S> arm = d + t * qw + cross(u, t);
+      const V<S> c_hi = row(0), c_lo = row(3);
+      const S hi_c[3] = {c_hi.x, c_hi.y, c_hi.z}, lo_c[3] = {c_lo.x, c_lo.y, c_lo.z};
+      const S arm_c[3] = {arm.x, arm.y, arm.z};
+      for (int c = 0; c < 3; ++c) {
+        // floatpair: two_sum(com, arm), then fast_two_sum(hi, err + com_lo)
+        const Pair<S> sum = two_sum(hi_c[c], arm_c[c]);
+        const S lo = sum.lo + lo_c[c], p = sum.hi + lo;
+        store(&res[c][j], p);
+        store(&res[3 + c][j], lo - (p - sum.hi));
+      }
+      const V<S> outs[] = {row(6) + cross(w, arm), w, arm};
+      for (int k = 0; k < 3; ++k) {
+        store(&res[6 + 3 * k][j], outs[k].x);
+        store(&res[7 + 3 * k][j], outs[k].y);
+        store(&res[8 + 3 * k][j], outs[k].z);
+      }
+    }
+    E* const rows[5] = {pos, pos_lo, v_out, w_out, arm_out};
+    for (int k = 0; k < 5; ++k) {
+      for (int j = 0; j < m; ++j) {
+        for (int c = 0; c < 3; ++c) rows[k][3 * (i0 + j) + c] = res[3 * k + c][j];
+      }
     }
   }
 }
