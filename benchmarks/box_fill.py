@@ -14,7 +14,7 @@ LIGGGHTS on one process).
 
     python benchmarks/box_fill.py [--quick] [--steps 2000] [--vs-liggghts]
         [--shape spheres|dumbbells|tetrahedra|cubes] [--reduction segment|naive]
-        [--rotation splitting|rk4|tsit5|dopri5]
+        [--rotation splitting|rk4|tsit5|dopri5] [--order cells|given]
 """
 
 from __future__ import annotations
@@ -41,20 +41,29 @@ SHAPES = {"spheres": ("a_spheres", 1), "dumbbells": ("b_dumbbells", 2),
           "tetrahedra": ("d_tetra", 4), "cubes": ("c_cubes", 8)}  # fmt: skip
 
 
-def build_sim(case: str, dtype, spheres_per_body: int = 1, rotation: str = "splitting"):
+def build_sim(
+    case: str, dtype, spheres_per_body: int = 1, rotation: str = "splitting", order: str = "cells"
+):
+    """The peers' settled state of ``case``; ``order="cells"`` puts the particles in
+    :func:`jaxdem.spatial_order` (bodies whole), ``"given"`` keeps the dump's order."""
     import numpy as np
 
     import jaxdem as jd
 
     state = read_liggghts_dump(boxfill_state_path(case))
     mat = jd.Material(k_n=KN, e_n=0.5, mu_s=0.5)
-    n = state["positions"].shape[0]
+    pos, vel = state["positions"], state["velocities"]
+    n = pos.shape[0]
     bodies = None if spheres_per_body == 1 else np.arange(n) // spheres_per_body
+    if order == "cells":
+        perm = jd.spatial_order(pos, bodies, cell_size=2 * R + SKIN)
+        pos, vel = pos[perm], vel[perm]
+        bodies = None if bodies is None else bodies[perm]
     sim = jd.Simulation.create(
-        state["positions"],
+        pos,
         R,
         density=RHO,
-        velocities=state["velocities"],
+        velocities=vel,
         material=mat,
         walls=jd.box((0.0, 0.0, 0.0), (0.1, 0.1, 1.0), mat),
         gravity=(0.0, 0.0, -G),
@@ -221,12 +230,17 @@ def main():
         help="rotation solver of the aggregates (fixed-step splitting or rk4, adaptive "
         "tsit5/dopri5)",
     )  # fmt: skip
+    parser.add_argument(
+        "--order", choices=("cells", "given"), default="cells",
+        help="particle order: row-major over cells (jaxdem.spatial_order; LIGGGHTS sorts "
+        "its atoms so too) or the dump's",
+    )  # fmt: skip
     args = parser.parse_args()
     dtype = apply_dtype(args.dtype)
     steps = args.steps or (200 if args.quick else 2000)
     repeats = 3 if args.quick else args.repeats
     case, per_body = SHAPES[args.shape]
-    sim = build_sim(case, dtype, per_body, rotation=args.rotation)
+    sim = build_sim(case, dtype, per_body, rotation=args.rotation, order=args.order)
     naive = args.reduction == "naive"
     record = {
         "bench": "box_fill",
@@ -235,6 +249,7 @@ def main():
         "dtype": args.dtype,
         "reduction": args.reduction,
         "rotation": args.rotation if per_body > 1 else None,
+        "order": args.order,
         "device": device_kind(),
     }
     with reduction(naive):
@@ -245,7 +260,9 @@ def main():
             ms_agg = aggregate_ms(sim, repeats)
         record["aggregate_ms_per_step"] = round(ms_agg, 4)
         record["aggregate_fraction"] = round(ms_agg / record["ms_per_step"], 4)
-        spheres = measure(build_sim("a_spheres", dtype), steps, args.warm, repeats)
+        spheres = measure(
+            build_sim("a_spheres", dtype, order=args.order), steps, args.warm, repeats
+        )
         record["spheres_us_per_particle_step"] = spheres["us_per_particle_step"]
         record["ratio_to_spheres"] = round(
             record["us_per_particle_step"] / spheres["us_per_particle_step"], 3

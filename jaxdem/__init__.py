@@ -30,6 +30,7 @@ _EXPORTS = {
     "NeighborConfig": "neighbors.lists",
     "NeighborList": "neighbors.lists",
     "NeighborSearch": "neighbors.lists",
+    "spatial_order": "neighbors.order",
     "System": "engine.system",
     "Params": "engine.system",
     "State": "engine.state",

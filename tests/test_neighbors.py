@@ -725,3 +725,30 @@ def test_an_overflowing_pair_list_grows_by_a_quarter_not_twice():
         bigger = grow(cfg, over)
         assert bigger.pair_capacity == expect > count
         assert bigger.capacity == cfg.capacity and bigger.wall_capacity == cfg.wall_capacity
+
+
+def test_spatial_order_is_row_major_over_cells_with_bodies_whole():
+    """``spatial_order``: a permutation; cells in row-major order (x fastest); each
+    body's members together in their given order; bad input refused up front."""
+    rng = np.random.default_rng(0)
+    n_bodies, k = 200, 4
+    centres = rng.uniform(0.0, 1.0, (n_bodies, 3))
+    pos = np.repeat(centres, k, axis=0) + rng.normal(0.0, 1e-3, (n_bodies * k, 3))
+    body = np.repeat(rng.permutation(n_bodies), k)  # ids not in order of the arrays
+    order = jd.spatial_order(pos, body, cell_size=0.25)
+    assert sorted(order.tolist()) == list(range(n_bodies * k))
+    runs = body[order].reshape(n_bodies, k)
+    assert np.all(runs == runs[:, :1])  # every body's members consecutive
+    assert np.all(np.diff(order.reshape(n_bodies, k), axis=1) > 0)  # in their given order
+    cell = np.floor((centres - centres.min(0)) / 0.25).astype(int)
+    first = order.reshape(n_bodies, k)[:, 0] // k
+    key = (cell[first, 2] * 4 + cell[first, 1]) * 4 + cell[first, 0]
+    assert np.all(np.diff(key) >= 0)
+    spheres = jd.spatial_order(pos)  # free spheres, the default cell size
+    assert sorted(spheres.tolist()) == list(range(n_bodies * k))
+    with pytest.raises(jd.InputError, match=r"\(N, 3\)"):
+        jd.spatial_order(pos[:, :2])
+    with pytest.raises(jd.InputError, match="body_ids"):
+        jd.spatial_order(pos, body[:-1])
+    with pytest.raises(jd.InputError, match="cell_size"):
+        jd.spatial_order(pos, cell_size=0.0)
