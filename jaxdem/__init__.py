@@ -173,6 +173,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs
     from .io.files import list_snapshots
     from .io.output import Output, resume
     from .neighbors.lists import NeighborConfig, NeighborList, NeighborSearch
+    from .neighbors.order import spatial_order
     from .physics.contact import ContactHistory, ContactModel
     from .physics.material import Material, contact_duration, damping_coefficient
     from .physics.walls import Walls, box, no_walls, plane
