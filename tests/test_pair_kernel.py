@@ -393,15 +393,16 @@ def _bodies_case(dtype, n_bodies=300, n=2400, seed=5):
 
 
 @needs_kernel
-def test_body_kernels_match_the_jax_functions(dtype):
+@pytest.mark.parametrize("n", [2400, 20000])  # one thread; two halves
+def test_body_kernels_match_the_jax_functions(dtype, n):
     """The member broadcasts and body sums of ``engine/body_kernel.py`` against
     ``physics.bodies``: values to round-off, under vmap per member, derivatives the
-    JAX functions'."""
+    JAX functions'; the same bits again (the halves' sums do not depend on threads)."""
     from jaxdem.engine import body_kernel
     from jaxdem.physics import bodies as law
 
     dtype = str(jnp.dtype(dtype))
-    b, body, spin, force, torque = _bodies_case(dtype)
+    b, body, spin, force, torque = _bodies_case(dtype, n_bodies=n // 8, n=n)
     tol = TOL[dtype]
 
     def move(fn, com, quat):
@@ -422,6 +423,9 @@ def test_body_kernels_match_the_jax_functions(dtype):
     sums = jax.jit(lambda f, t: body_kernel.body_sums(f, t, arm, body, b.count))(force, torque)
     for g, w in zip(sums, law.body_sums(force, torque, arm, body, b.count), strict=True):
         np.testing.assert_allclose(g, w, rtol=0, atol=tol * float(jnp.max(jnp.abs(w))))
+    again = body_kernel.body_sums(force, torque, arm, body, b.count)
+    for g, a in zip(sums, again, strict=True):
+        np.testing.assert_array_equal(g, a)
 
     def outcome(mod, com, quat, f):
         (p, p_lo), v, w, a = move(mod.member_motion, com, quat)

@@ -988,16 +988,16 @@ ffi::Error Motion(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::RemainingR
 // member_motion: operands com, com_lo, vel, spin (B, 3), quat (B, 4), offsets
 // (N, 3), body (N,); results pos, pos_lo, vel, spin and the lever arm, all (N, 3).
 template <typename E>
-void members_move(int64_t n, int64_t nb, const E* com, const E* com_lo, const E* vel,
-                  const E* spin, const E* quat, const E* offsets, const int32_t* body, E* pos,
-                  E* pos_lo, E* v_out, E* w_out, E* arm_out) {
+void members_move(int64_t begin, int64_t n, int64_t nb, const E* com, const E* com_lo,
+                  const E* vel, const E* spin, const E* quat, const E* offsets,
+                  const int32_t* body, E* pos, E* pos_lo, E* v_out, E* w_out, E* arm_out) {
   // kBlock members at a time, as the pairs: their bodies' rows gathered into
   // columns, the arithmetic on vectors of kLanes, the results scattered back to
   // rows (a vector read right after the scalar writes it spans would stall)
   using S = typename Lanes<E>::type;
   alignas(64) E in[19][kBlock];  // com, com_lo, vel, spin, quat (4), offset
   alignas(64) E res[15][kBlock];  // pos, pos_lo, vel, spin, arm
-  for (int64_t i0 = 0; i0 < n; i0 += kBlock) {
+  for (int64_t i0 = begin; i0 < n; i0 += kBlock) {
     const int m = static_cast<int>(std::min<int64_t>(kBlock, n - i0));
     for (int j = 0; j < kBlock; ++j) {
       const int64_t i = i0 + std::min(j, m - 1);  // past the end: the last member again
@@ -1052,11 +1052,11 @@ void members_move(int64_t n, int64_t nb, const E* com, const E* com_lo, const E*
 // and the torque about the centre of mass, (B, 3) each (ids out of range dropped,
 // as jax.ops.segment_sum drops them), summed member by member.
 template <typename E>
-void members_sum(int64_t n, int64_t nb, const E* force, const E* torque, const E* arm,
-                 const int32_t* body, E* f_out, E* t_out) {
+void members_sum(int64_t begin, int64_t n, int64_t nb, const E* force, const E* torque,
+                 const E* arm, const int32_t* body, E* f_out, E* t_out) {
   std::fill(f_out, f_out + 3 * nb, E(0));
   std::fill(t_out, t_out + 3 * nb, E(0));
-  for (int64_t i = 0; i < n; ++i) {
+  for (int64_t i = begin; i < n; ++i) {
     const int64_t b = body[i];
     if (b < 0 || b >= nb) continue;
     const E* f = force + 3 * i;
@@ -1071,9 +1071,18 @@ void members_sum(int64_t n, int64_t nb, const E* force, const E* torque, const E
 }
 
 // Under vmap every operand and result has a leading batch axis
-// (vmap_method="broadcast_all"); members are evaluated one after another.
+// (vmap_method="broadcast_all"); members are evaluated one after another. From
+// 2 x kThreadedPairs members on, each is split in two halves at a block boundary,
+// the second on one of XLA's threads (``share``); the second half's body sums go
+// to their own rows and are added in a fixed order, so the bits do not depend on
+// which thread ran what.
+inline int64_t member_split(int64_t n) {
+  return n < 2 * kThreadedPairs ? n : (n / 2 + kBlock - 1) / kBlock * kBlock;
+}
+
 template <typename E>
-ffi::Error RunMemberMotion(ffi::RemainingArgs args, ffi::RemainingRets rets) {
+ffi::Error RunMemberMotion(ffi::ThreadPool& pool, ffi::RemainingArgs args,
+                           ffi::RemainingRets rets) {
   auto in = [&](size_t i) { return args.get<ffi::AnyBuffer>(i).value(); };
   auto out = [&](size_t i) { return rets.get<ffi::AnyBuffer>(i).value(); };
   const auto dims = in(6).dimensions();  // body ids: (N,) or (batch, N)
@@ -1082,18 +1091,28 @@ ffi::Error RunMemberMotion(ffi::RemainingArgs args, ffi::RemainingRets rets) {
   const int64_t nb = batch == 0 ? 0 : in(0).element_count() / batch / 3;
   if (nb == 0) return ffi::Error::InvalidArgument("jaxdem member kernel: no bodies");
   for (int64_t k = 0; k < batch; ++k) {
-    members_move<E>(n, nb, data<E>(in(0)) + k * 3 * nb, data<E>(in(1)) + k * 3 * nb,
-                    data<E>(in(2)) + k * 3 * nb, data<E>(in(3)) + k * 3 * nb,
-                    data<E>(in(4)) + k * 4 * nb, data<E>(in(5)) + k * 3 * n,
-                    data<int32_t>(in(6)) + k * n, data<E>(*out(0)) + k * 3 * n,
-                    data<E>(*out(1)) + k * 3 * n, data<E>(*out(2)) + k * 3 * n,
-                    data<E>(*out(3)) + k * 3 * n, data<E>(*out(4)) + k * 3 * n);
+    auto range = [&, k](int64_t begin, int64_t end) {
+      members_move<E>(begin, end, nb, data<E>(in(0)) + k * 3 * nb, data<E>(in(1)) + k * 3 * nb,
+                      data<E>(in(2)) + k * 3 * nb, data<E>(in(3)) + k * 3 * nb,
+                      data<E>(in(4)) + k * 4 * nb, data<E>(in(5)) + k * 3 * n,
+                      data<int32_t>(in(6)) + k * n, data<E>(*out(0)) + k * 3 * n,
+                      data<E>(*out(1)) + k * 3 * n, data<E>(*out(2)) + k * 3 * n,
+                      data<E>(*out(3)) + k * 3 * n, data<E>(*out(4)) + k * 3 * n);
+    };
+    const int64_t split = member_split(n);
+    if (split == n) {
+      range(0, n);
+      continue;
+    }
+    std::function<void()> first = [&]() { range(0, split); };
+    std::function<void()> second = [&]() { range(split, n); };
+    share<std::function<void()>>(pool, first, second);
   }
   return ffi::Error::Success();
 }
 
 template <typename E>
-ffi::Error RunBodySums(ffi::RemainingArgs args, ffi::RemainingRets rets) {
+ffi::Error RunBodySums(ffi::ThreadPool& pool, ffi::RemainingArgs args, ffi::RemainingRets rets) {
   auto in = [&](size_t i) { return args.get<ffi::AnyBuffer>(i).value(); };
   auto out = [&](size_t i) { return rets.get<ffi::AnyBuffer>(i).value(); };
   const auto dims = in(3).dimensions();  // body ids: (N,) or (batch, N)
@@ -1101,28 +1120,44 @@ ffi::Error RunBodySums(ffi::RemainingArgs args, ffi::RemainingRets rets) {
   const int64_t batch = dims.size() == 2 ? dims[0] : 1;
   const int64_t nb = batch == 0 ? 0 : out(0)->element_count() / batch / 3;
   for (int64_t k = 0; k < batch; ++k) {
-    members_sum<E>(n, nb, data<E>(in(0)) + k * 3 * n, data<E>(in(1)) + k * 3 * n,
-                   data<E>(in(2)) + k * 3 * n, data<int32_t>(in(3)) + k * n,
-                   data<E>(*out(0)) + k * 3 * nb, data<E>(*out(1)) + k * 3 * nb);
+    const E *f = data<E>(in(0)) + k * 3 * n, *t = data<E>(in(1)) + k * 3 * n;
+    const E* a = data<E>(in(2)) + k * 3 * n;
+    const int32_t* ids = data<int32_t>(in(3)) + k * n;
+    E *f_out = data<E>(*out(0)) + k * 3 * nb, *t_out = data<E>(*out(1)) + k * 3 * nb;
+    const int64_t split = member_split(n);
+    if (split == n) {
+      members_sum<E>(0, n, nb, f, t, a, ids, f_out, t_out);
+      continue;
+    }
+    std::vector<E> half(6 * nb);
+    std::function<void()> first = [&]() { members_sum<E>(0, split, nb, f, t, a, ids, f_out, t_out); };
+    std::function<void()> second = [&]() {
+      members_sum<E>(split, n, nb, f, t, a, ids, half.data(), half.data() + 3 * nb);
+    };
+    share<std::function<void()>>(pool, first, second);
+    for (int64_t i = 0; i < 3 * nb; ++i) {
+      f_out[i] += half[i];
+      t_out[i] += half[3 * nb + i];
+    }
   }
   return ffi::Error::Success();
 }
 
-ffi::Error MemberMotion(ffi::RemainingArgs args, ffi::RemainingRets rets) {
+ffi::Error MemberMotion(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::RemainingRets rets) {
   if (args.size() != 7 || rets.size() != 5) {
     return ffi::Error::InvalidArgument("jaxdem member kernel: expected 7 operands and 5 results");
   }
   return by_dtype(args, "jaxdem member kernel", [&](auto e) {
-    return RunMemberMotion<decltype(e)>(args, rets);
+    return RunMemberMotion<decltype(e)>(pool, args, rets);
   });
 }
 
-ffi::Error BodySums(ffi::RemainingArgs args, ffi::RemainingRets rets) {
+ffi::Error BodySums(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::RemainingRets rets) {
   if (args.size() != 4 || rets.size() != 2) {
     return ffi::Error::InvalidArgument("jaxdem body-sum kernel: expected 4 operands and 2 results");
   }
   return by_dtype(args, "jaxdem body-sum kernel", [&](auto e) {
-    return RunBodySums<decltype(e)>(args, rets);
+    return RunBodySums<decltype(e)>(pool, args, rets);
   });
 }
 
@@ -1166,8 +1201,10 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemLargestMotion, Motion,
                                   .Attr<double>("box_y")
                                   .Attr<double>("box_z"));
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemMemberMotion, MemberMotion,
-                              ffi::Ffi::Bind().RemainingArgs().RemainingRets());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(
+    JaxdemMemberMotion, MemberMotion,
+    ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().RemainingArgs().RemainingRets());
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemBodySums, BodySums,
-                              ffi::Ffi::Bind().RemainingArgs().RemainingRets());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(
+    JaxdemBodySums, BodySums,
+    ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().RemainingArgs().RemainingRets());
