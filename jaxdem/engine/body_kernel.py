@@ -1,8 +1,8 @@
 """The member broadcasts and body sums of rigid aggregates as compiled CPU kernels.
 
 Every step of a run with aggregates broadcasts the bodies' motion to their
-member spheres twice (``physics.bodies.member_motion``) and sums the members'
-forces and torques into their bodies once (``physics.bodies.body_sums``).
+member spheres (``physics.bodies.member_motion``) and sums the members'
+forces and torques into their bodies (``physics.bodies.body_sums``).
 On XLA's CPU backend each is a dozen gathers, crosses and a scatter over the
 members, each its own loop; with the contact kernel they were most of an
 aggregate step (benchmarks/README.md, "Aggregates through the kernel"). The

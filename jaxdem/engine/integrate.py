@@ -19,7 +19,7 @@ from ..gravity.field import point_mass_accelerations
 from ..neighbors import lists as nb
 from ..physics import floatpair as fp
 from ..physics import fusion as _fusion
-from ..physics.bodies import momentum_of, spin_from_momentum
+from ..physics.bodies import member_velocities, momentum_of, spin_from_momentum
 from ..physics.contact import ContactHistory
 from ..physics.rigid import quat_rotate, rotate_bodies
 from . import pair_kernel as _kernel
@@ -147,10 +147,8 @@ def _step_bodies(state: State, params: Params, system: System, field_step) -> St
     bodies = dataclasses.replace(
         b, com=com, com_lo=com_lo, vel=vel, quat=quat, w_body=w_body, force=force, torque=torque
     )
-    # the members' motion at the end of the step: the orientation, so the lever
-    # arms, are those the forces were evaluated with (one gather-and-cross loop)
-    w_i = quat_rotate(quat, w_body)[state.body]
-    v_i = vel[state.body] + jnp.cross(w_i, arm)
+    # the orientation, so the lever arms, are those the forces were evaluated with
+    v_i, w_i = member_velocities(state.body, vel, quat_rotate(quat, w_body), arm)
     return dataclasses.replace(
         moved,
         vel=v_i,
@@ -261,9 +259,7 @@ def field_kick(state: State, field: Array, h) -> State:
         )
         vel = b.vel + h * f / b.mass[:, None]
         w_body = spin_from_momentum(b, b.quat, momentum_of(b, b.quat, b.w_body) + h * t)
-        _, v_i, w_i, _ = member_motion(
-            b, state.body, b.com, vel, b.quat, quat_rotate(b.quat, w_body)
-        )
+        v_i, w_i = member_velocities(state.body, vel, quat_rotate(b.quat, w_body), arm)
         bodies = dataclasses.replace(b, vel=vel, w_body=w_body)
         state = dataclasses.replace(state, vel=v_i, spin=w_i, bodies=bodies)
     if state.points is not None:

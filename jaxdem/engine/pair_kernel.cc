@@ -993,7 +993,7 @@ void members_move(int64_t begin, int64_t n, int64_t nb, const E* com, const E* c
                   const int32_t* body, E* pos, E* pos_lo, E* v_out, E* w_out, E* arm_out) {
   // kBlock members at a time, as the pairs: their bodies' rows gathered into
   // columns, the arithmetic on vectors of kLanes, the results scattered back to
-  // rows (a vector read right after the scalar writes it spans would stall)
+  // rows (about 70 loads and stores a member, what it costs: 10-12 ns)
   using S = typename Lanes<E>::type;
   alignas(64) E in[19][kBlock];  // com, com_lo, vel, spin, quat (4), offset
   alignas(64) E res[15][kBlock];  // pos, pos_lo, vel, spin, arm

@@ -37,6 +37,7 @@ __all__ = [
     "mass_properties",
     "contact_inertia",
     "member_motion",
+    "member_velocities",
     "body_sums",
 ]
 
@@ -206,6 +207,14 @@ def member_motion(bodies: Bodies, body: Array, com, vel, quat, spin_space, com_l
     hi, err = fp.two_sum(com[body], arm)
     pos = fp.fast_two_sum(hi, err + com_lo[body])
     return pos, vel[body] + jnp.cross(w, arm), w, arm
+
+
+def member_velocities(body: Array, vel, spin_space, arm):
+    """Member velocities and spins ``(N, 3)`` of bodies moving with ``vel`` and
+    ``spin_space`` ``(B, 3)``, from lever arms ``arm`` the orientation already gave
+    (:func:`member_motion`'s velocity part, without rotating the offsets again)."""
+    w = spin_space[body]
+    return vel[body] + jnp.cross(w, arm), w
 
 
 # Benchmark hook, not a model option: inside ``naive_member_search()`` the body
