@@ -103,7 +103,9 @@ def aggregate_ms(sim, repeats: int, dt: float = DT) -> float:
         def body(bb, _):
             torque = None if sy.rotation.method == "splitting" else bb.torque
             q, w = rotate_bodies(bb.quat, bb.w_body, torque, bb.inertia, dt, sy.rotation)
-            pos, vel, spin, arm = member_motion(bb, st.body, bb.com, bb.vel, q, bb.spin())
+            pos, vel, spin, arm = member_motion(
+                bb.offsets, st.body, bb.com, bb.com_lo, bb.vel, q, bb.spin()
+            )
             pos = pos[0] if isinstance(pos, tuple) else pos  # float pair (pos, pos_lo)
             f, t = body_sums(pos, spin, arm, st.body, bb.count)
             # every result feeds the next iteration, so nothing is dead or hoisted

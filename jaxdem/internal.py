@@ -16,11 +16,10 @@ instead of from private modules (``tests/test_architecture.py`` checks).
   ``gravity_tree`` (:mod:`jaxdem.gravity.tree`: ``build_plan``, ``evaluate``
   and its ``DEFAULT_*`` settings).
 - Rigid aggregates (:mod:`jaxdem.physics.bodies`, :mod:`jaxdem.physics.rigid`):
-  ``body_sums``, ``member_motion`` (as the step evaluates them: by the compiled
-  kernel of :mod:`jaxdem.engine.body_kernel` where it applies),
-  ``naive_member_search`` (the search
-  baseline the segment sums are measured against), ``rotate_bodies``,
-  ``RotationSolver``, ``quat_rotate``.
+  ``body_sums``, ``member_motion``, ``rotate_bodies`` (as the step evaluates
+  them: by the compiled kernels of :mod:`jaxdem.engine.body_kernel` where they
+  apply), ``naive_member_search`` (the search baseline the segment sums are
+  measured against), ``RotationSolver``, ``quat_rotate``.
 - Neighbour lists (:mod:`jaxdem.neighbors.lists`): ``build_neighbors``,
   ``remap_history``.
 - Scenarios (:mod:`jaxdem.scenarios`): ``get_scenario``, ``BoxFill``,
@@ -31,7 +30,7 @@ instead of from private modules (``tests/test_architecture.py`` checks).
 
 from __future__ import annotations
 
-from .engine.body_kernel import body_sums, member_motion
+from .engine.body_kernel import body_sums, member_motion, rotate_bodies
 from .engine.forces import accelerations, contact_forces, gravity_field
 from .engine.heap import release_freed
 from .engine.runner import _scan, _specialized
@@ -40,7 +39,7 @@ from .gravity.field import gravity_accelerations
 from .neighbors.lists import build as build_neighbors
 from .neighbors.lists import remap_history
 from .physics.bodies import naive_member_search
-from .physics.rigid import RotationSolver, quat_rotate, rotate_bodies
+from .physics.rigid import RotationSolver, quat_rotate
 from .scenarios._base import get_scenario
 from .scenarios._experiments import mean_and_stderr
 from .scenarios.box_fill import BoxFill

@@ -183,7 +183,11 @@ def test_kepler_orbit_of_two_aggregates(x64):
 
 
 def test_impulse_scheme_with_k_1_is_the_plain_scheme(x64):
-    """r-RESPA with k = 1 reproduces the plain leapfrog (no contacts: to round-off)."""
+    """r-RESPA with k = 1 reproduces the plain leapfrog (no contacts: to round-off).
+
+    The two order their sums differently: after 400 steps their positions (of
+    size 5, ulp 9e-16) differ by 0.7e-12 with XLA's rotation, 1.0e-12 with the
+    rotation kernel's sines."""
     plain, _ = _kepler_pair()
     split, _ = _kepler_pair(every=2)  # initialised with the field kept out of the forces
     a = plain.run(400, chunk=100, progress=False).state
@@ -192,7 +196,7 @@ def test_impulse_scheme_with_k_1_is_the_plain_scheme(x64):
         return _impulse(s, split.params, split.system, 1), None
 
     b = jax.jit(lambda s: jax.lax.scan(body, s, None, length=400)[0])(split.state)
-    np.testing.assert_allclose(b.pos, a.pos, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(b.pos, a.pos, rtol=0, atol=2e-12)
     np.testing.assert_allclose(b.vel, a.vel, rtol=0, atol=1e-12)
 
 

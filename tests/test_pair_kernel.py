@@ -227,7 +227,8 @@ def test_a_run_follows_the_jax_law(dtype, grains, monkeypatch):
     """A pile settling in a box, with the kernels and with the JAX law: 300 steps of
     spheres, 100 of rigid pairs of them (the member and body-sum kernels; the pile
     of pairs amplifies round-off faster: 2.5e-3 of the largest speed after 300
-    steps with the pair kernel alone)."""
+    steps with the pair kernel alone). A contact at zero overlap may be counted on
+    one side and not the other (the rotation kernel's sines are not XLA's bits)."""
     dtype = str(jnp.dtype(dtype))
     sim = _pile(dtype, None if grains == "spheres" else np.arange(600) // 2)
     runs = {}
@@ -236,7 +237,8 @@ def test_a_run_follows_the_jax_law(dtype, grains, monkeypatch):
         jax.clear_caches()  # the switch is read when the step is traced
         runs[flag] = sim.run(300 if grains == "spheres" else 100).state
     a, b = runs["1"], runs["0"]
-    assert int(a.diagnostics.n_pair_contacts) == int(b.diagnostics.n_pair_contacts) > 50
+    counts = int(a.diagnostics.n_pair_contacts), int(b.diagnostics.n_pair_contacts)
+    assert abs(counts[0] - counts[1]) <= 1 and min(counts) > 50
     scale = float(jnp.max(jnp.abs(b.vel)))
     tol = {"float32": 1e-3, "float64": 1e-9}[dtype]
     np.testing.assert_allclose(a.vel, b.vel, rtol=0, atol=tol * scale)
@@ -406,7 +408,7 @@ def test_body_kernels_match_the_jax_functions(dtype, n):
     tol = TOL[dtype]
 
     def move(fn, com, quat):
-        return fn(b, body, com, b.vel, quat, spin)
+        return fn(b.offsets, body, com, b.com_lo, b.vel, quat, spin)
 
     got = jax.jit(lambda c, q: move(body_kernel.member_motion, c, q))(b.com, b.quat)
     want = move(law.member_motion, b.com, b.quat)
@@ -447,3 +449,59 @@ def test_body_kernels_match_the_jax_functions(dtype, n):
         np.testing.assert_allclose(
             batched[i], outcome(body_kernel, b.com * s, b.quat, force * s), rtol=tol
         )
+
+
+@needs_kernel
+def test_rotation_kernel_matches_the_splitting_solver(dtype):
+    """``body_kernel.rotate_bodies`` against ``physics.rigid.rotate_bodies``
+    ("splitting"): turns of up to a third of a radian a step to round-off, a turn
+    about one axis exactly ``(cos, sin)`` of half its angle at any size (past the
+    range reduction too), derivatives the solver's, and per member under vmap."""
+    from jaxdem.engine import body_kernel
+    from jaxdem.physics import rigid
+
+    dtype = str(jnp.dtype(dtype))
+    eps = float(jnp.finfo(dtype).eps)
+    rng = np.random.default_rng(5)
+    n = 333  # not a multiple of the kernel's blocks
+    q = rng.normal(size=(n, 4))
+    q = jnp.asarray(q / np.linalg.norm(q, axis=1, keepdims=True), dtype)
+    inertia = jnp.asarray(rng.uniform(0.1, 2.0, (n, 3)), dtype)
+    solver, dt = rigid.RotationSolver(), 0.01
+    kernel = jax.jit(lambda q, w, i, h: body_kernel.rotate_bodies(q, w, None, i, h, solver))
+    assert "jaxdem_free_rotation" in str(jax.make_jaxpr(kernel)(q, q[:, 1:], inertia, 0.01))
+    for scale in (1e-3, 1.0, 30.0):  # turns of about 1e-5, 1e-2 and 0.3 rad
+        w = jnp.asarray(rng.normal(0.0, scale, (n, 3)), dtype)
+        got = kernel(q, w, inertia, dt)
+        want = rigid.rotate_bodies(q, w, None, inertia, dt, solver)
+        for g, r in zip(got, want, strict=True):
+            assert g.shape == r.shape and g.dtype == r.dtype
+            size = np.max(np.abs(np.asarray(r)), axis=1, keepdims=True)
+            assert np.max(np.abs(np.asarray(g) - np.asarray(r)) / size) < 64 * eps
+    # one axis: q = (cos, sin) of half the angle, whatever its size
+    angle = np.array([0.3, 2.0, -3.5, 7.0, 100.0, -2.5e3, 1e5, 3e7])
+    w = np.zeros((angle.size, 3))
+    w[:, 0] = angle
+    one = jnp.asarray(np.tile([1.0, 0.0, 0.0, 0.0], (angle.size, 1)), dtype)
+    q1, w1 = kernel(one, jnp.asarray(w, dtype), jnp.ones((angle.size, 3), dtype), 1.0)
+    half = np.asarray(jnp.asarray(angle, dtype), np.float64) / 2
+    np.testing.assert_allclose(q1[:, 0], np.cos(half), rtol=0, atol=1e3 * eps)
+    np.testing.assert_allclose(q1[:, 1], np.sin(half), rtol=0, atol=1e3 * eps)
+    np.testing.assert_array_equal(w1, jnp.asarray(w, dtype))
+
+    w = jnp.asarray(rng.normal(0.0, 10.0, (n, 3)), dtype)
+    weights = jnp.asarray(rng.normal(size=(n, 7)), dtype)
+
+    def outcome(fn, q, w, h):
+        q2, w2 = fn(q, w, None, inertia, h, solver)
+        return jnp.sum(weights * jnp.concatenate([q2, w2], axis=1))
+
+    args = (q, w, jnp.asarray(dt, dtype))
+    g_kernel = jax.grad(lambda *a: outcome(body_kernel.rotate_bodies, *a), (0, 1, 2))(*args)
+    g_law = jax.grad(lambda *a: outcome(rigid.rotate_bodies, *a), (0, 1, 2))(*args)
+    _assert_close(g_law, g_kernel, TOL[dtype])
+    steps = jnp.asarray([0.005, 0.02], dtype)
+    batched = jax.vmap(lambda h: kernel(q, w, inertia, h))(steps)
+    for i, h in enumerate(steps):
+        for b, s in zip(batched, kernel(q, w, inertia, h), strict=True):
+            np.testing.assert_array_equal(b[i], s)

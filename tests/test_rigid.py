@@ -11,16 +11,19 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxdem.engine import body_kernel
 from jaxdem.physics.rigid import RotationSolver, quat_mul, quat_rotate, rotate_bodies
 
 INERTIA = (1.0, 2.0, 3.0)  # asymmetric, principal moments [kg m^2]
 W0 = ((0.3, 1.0, 0.2), (1.0, 0.05, 0.05), (0.02, 0.03, 1.0))  # three bodies [rad/s]
 
 
-@functools.partial(jax.jit, static_argnames=("n", "solver"))
-def _spin(q, w, inertia, torque, dt, n, solver):
+@functools.partial(jax.jit, static_argnames=("n", "solver", "kernel"))
+def _spin(q, w, inertia, torque, dt, n, solver, kernel=False):
+    rotate = body_kernel.rotate_bodies if kernel else rotate_bodies
+
     def body(carry, _):
-        q, w = rotate_bodies(*carry, torque, inertia, dt, solver)
+        q, w = rotate(*carry, torque, inertia, dt, solver)
         return (q, w), (q, w)
 
     return jax.lax.scan(body, (q, w), None, length=n)[1]
@@ -39,10 +42,10 @@ def _invariants(q, w, inertia):
     return np.asarray(L), np.asarray(ke)
 
 
-def _errors(method, dt, n):
+def _errors(method, dt, n, kernel=False):
     q0, w0, inertia = _bodies()
     torque = None if method == "splitting" else jnp.zeros_like(w0)
-    qs, ws = _spin(q0, w0, inertia, torque, dt, n, RotationSolver(method=method))
+    qs, ws = _spin(q0, w0, inertia, torque, dt, n, RotationSolver(method=method), kernel)
     L0, ke0 = _invariants(q0, w0, inertia)
     L, ke = _invariants(qs, ws, inertia)
     err_L = np.max(np.linalg.norm(L - L0, axis=-1) / np.linalg.norm(L0, axis=-1))
@@ -57,16 +60,18 @@ def test_adaptive_solvers_conserve_L_and_energy(x64, method):
     assert err_L < 1e-8 and err_ke < 1e-8, (err_L, err_ke)
 
 
-def test_splitting_conserves_L_to_round_off_and_bounds_the_energy_error(x64):
+@pytest.mark.parametrize("kernel", [False, True], ids=["diffrax", "kernel"])
+def test_splitting_conserves_L_to_round_off_and_bounds_the_energy_error(x64, kernel):
     """L is an invariant of every sub-rotation: observed 2.4e-14 after 10^4 steps
     of h w = 0.01 (7.3e-14 after 4 x 10^4: round-off only). The energy error of
     a symplectic method oscillates without drift: observed 7.2e-7 over 10^4 steps
     and the same 7.2e-7 over 4 x 10^4 (RK4 at the same step: 5e-12 and 7e-12,
-    growing; its L error 1e-10 and 3.4e-10)."""
-    err_L, err_ke = _errors("splitting", 0.01, 10_000)
+    growing; its L error 1e-10 and 3.4e-10). The same for the CPU kernel of the
+    solver (``engine/body_kernel.py``; the diffrax solver where it was not built)."""
+    err_L, err_ke = _errors("splitting", 0.01, 10_000, kernel)
     assert err_L < 1e-12, err_L
     assert err_ke < 2e-6, err_ke
-    err_L_long, err_ke_long = _errors("splitting", 0.01, 40_000)
+    err_L_long, err_ke_long = _errors("splitting", 0.01, 40_000, kernel)
     assert err_L_long < 1e-12, err_L_long
     assert err_ke_long < 1.01 * err_ke, (err_ke, err_ke_long)
 

@@ -19,9 +19,10 @@ import warnings
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 from jax.custom_derivatives import SymbolicZero
 
-__all__ = ["library", "register", "switched_off", "with_reference_jvp"]
+__all__ = ["library", "one_float_dtype", "register", "switched_off", "with_reference_jvp"]
 
 
 @functools.cache
@@ -68,6 +69,12 @@ def register(stem: str, targets: tuple[tuple[str, str], ...]) -> bool:
         )
         return False
     return True
+
+
+def one_float_dtype(*arrays) -> bool:
+    """Whether ``arrays`` share one dtype the kernels are built for (float32 or float64)."""
+    dtype = arrays[0].dtype
+    return dtype in (jnp.float32, jnp.float64) and all(a.dtype == dtype for a in arrays)
 
 
 def switched_off(variable: str) -> bool:

@@ -19,11 +19,11 @@ from ..gravity.field import point_mass_accelerations
 from ..neighbors import lists as nb
 from ..physics import floatpair as fp
 from ..physics import fusion as _fusion
-from ..physics.bodies import member_velocities, momentum_of, spin_from_momentum
+from ..physics.bodies import member_arms, member_velocities, momentum_of, spin_from_momentum
 from ..physics.contact import ContactHistory
-from ..physics.rigid import quat_rotate, rotate_bodies
+from ..physics.rigid import quat_rotate
 from . import pair_kernel as _kernel
-from .body_kernel import body_sums, member_motion
+from .body_kernel import body_sums, member_motion, rotate_bodies
 from .forces import (
     accelerations,
     body_forces,
@@ -134,7 +134,7 @@ def _step_bodies(state: State, params: Params, system: System, field_step) -> St
     time, time_lo = fp.add(state.time, state.time_lo, dt)
     spin_pred = quat_rotate(quat, w_rot + spin_from_momentum(b, quat, half * b.torque))
     pos, v_pred, w_pred, arm = member_motion(
-        b, state.body, com, vel_half + half * b.force * inv_m, quat, spin_pred, com_lo
+        b.offsets, state.body, com, com_lo, vel_half + half * b.force * inv_m, quat, spin_pred
     )
     moved = _neighbors_stage(state, pos, time, params, system)
     moved, field = field_step(moved)
@@ -253,7 +253,7 @@ def field_kick(state: State, field: Array, h) -> State:
     if b is None:
         state = dataclasses.replace(state, vel=state.vel + h * field)
     else:
-        arm = quat_rotate(b.quat[state.body], b.offsets)
+        arm = member_arms(b.offsets, state.body, b.quat)
         f, t = body_sums(
             state.mass[:, None] * field, jnp.zeros_like(field), arm, state.body, b.count
         )

@@ -1,8 +1,9 @@
 // The contact forces of jaxdem/engine/forces.py (``pair_forces`` and
 // ``wall_forces``) as one loop over the pair list and one over the
 // particle-wall list, registered with XLA through its FFI (jax.ffi); and the
-// skin test's two maxima (``largest_motion``); and the member broadcasts and body
-// sums of rigid aggregates (``member_motion``, ``body_sums``), at the end of this file.
+// skin test's two maxima (``largest_motion``); and the member broadcasts, body
+// sums and torque-free rotation of rigid aggregates (``member_motion``,
+// ``body_sums``, ``rotate_bodies``), at the end of this file.
 //
 // The same arithmetic as the JAX law (jaxdem/physics/contact.py, the pair
 // geometry of jaxdem/engine/forces.py and the float pairs of
@@ -1143,6 +1144,167 @@ ffi::Error RunBodySums(ffi::ThreadPool& pool, ffi::RemainingArgs args, ffi::Rema
   return ffi::Error::Success();
 }
 
+// Sine and cosine lane by lane: the angle reduced by the nearest multiple of
+// pi/2 (Cody & Waite's three-part constant), then minimax polynomials on
+// [-pi/4, pi/4] (the coefficients of Cephes' sinf/cosf in float, of fdlibm's
+// __kernel_sin/__kernel_cos in double; Moshier 1989, Sun Microsystems 1993).
+// Lanes too large for the reduction to stay exact (or not finite) take std::sin and
+// std::cos.
+template <typename E>
+struct TrigConst;
+template <>
+struct TrigConst<float> {
+  using Int = int32_t;
+  static constexpr float p1 = 1.5703125f, p2 = 4.837512969970703125e-4f,
+                         p3 = 7.54978995489188216e-8f, big = 8192.0f;
+  static constexpr float s[] = {-1.6666654611e-1f, 8.3321608736e-3f, -1.9515295891e-4f};
+  static constexpr float c[] = {4.166664568298827e-2f, -1.388731625493765e-3f,
+                                2.443315711809948e-5f};
+};
+template <>
+struct TrigConst<double> {
+  using Int = int64_t;
+  static constexpr double p1 = 1.57079632673412561417e+00, p2 = 6.07710050630396597660e-11,
+                          p3 = 2.02226624879595063154e-21, big = 262144.0;
+  static constexpr double s[] = {-1.66666666666666324348e-01, 8.33333333332248946124e-03,
+                                 -1.98412698298579493134e-04, 2.75573137070700676789e-06,
+                                 -2.50507602534068634195e-08, 1.58969099521155010221e-10};
+  static constexpr double c[] = {4.16666666666666019037e-02, -1.38888888888741095749e-03,
+                                 2.48015872894767294178e-05, -2.75573143513906633035e-07,
+                                 2.08757232129817482790e-09, -1.13596475577881948265e-11};
+};
+
+template <typename E, typename S>
+inline void sincos_lanes(S x, S& sin_x, S& cos_x) {
+  using T = TrigConst<E>;
+  constexpr int ns = sizeof(T::s) / sizeof(E);
+  const S n = round_even<E>(x * E(2 / M_PI));
+  const S r = ((x - n * T::p1) - n * T::p2) - n * T::p3;
+  const S z = r * r;
+  S ps = splat<S>(T::s[ns - 1]), pc = splat<S>(T::c[ns - 1]);
+  for (int k = ns - 2; k >= 0; --k) {
+    ps = ps * z + T::s[k];
+    pc = pc * z + T::c[k];
+  }
+  const S sr = r + r * z * ps;
+  const S cr = (E(1) - E(0.5) * z) + z * z * pc;
+  // the quadrant n mod 4: swap sine and cosine where odd, then the signs
+  using I = typename Lanes<typename TrigConst<E>::Int>::type;
+  const I quadrant = __builtin_convertvector(n, I);
+  const I odd = (quadrant & 1) != 0;
+  sin_x = odd ? cr : sr;
+  cos_x = odd ? sr : cr;
+  sin_x = ((quadrant & 2) != 0) ? -sin_x : sin_x;
+  cos_x = (((quadrant + 1) & 2) != 0) ? -cos_x : cos_x;
+  const I large = !(vabs(x) < T::big);  // too large for the reduction, or not finite
+  const I none{};
+  if (std::memcmp(&large, &none, sizeof(I)) != 0) {
+    for (int l = 0; l < kLanes; ++l) {
+      if (large[l] != 0) {
+        sin_x[l] = std::sin(x[l]);
+        cos_x[l] = std::cos(x[l]);
+      }
+    }
+  }
+}
+
+// rigid.rotate_bodies with the "splitting" solver (torque-free): per body, the
+// turns about the principal axes in the sequence 1-2-3-2-1 (half, half, full,
+// half, half steps), each exact (rigid._axis_rotation), then the quaternion
+// renormalised. Operands quat (B, 4), w_body, inertia (B, 3) and the step dt ();
+// results the new quat and w_body.
+template <typename E>
+void free_rotation(int64_t nb, E dt, const E* quat, const E* w_body, const E* inertia,
+                   E* q_out, E* w_out) {
+  using S = typename Lanes<E>::type;
+  alignas(64) E in[10][kBlock];  // quat, w, inertia
+  alignas(64) E res[7][kBlock];
+  constexpr int axes[5] = {0, 1, 2, 1, 0}, kGroups = 4;
+  constexpr double fractions[5] = {0.5, 0.5, 1.0, 0.5, 0.5};
+  for (int64_t b0 = 0; b0 < nb; b0 += kBlock) {
+    const int m = static_cast<int>(std::min<int64_t>(kBlock, nb - b0));
+    for (int j = 0; j < kBlock; ++j) {
+      const int64_t b = b0 + std::min(j, m - 1);  // past the end: the last body again
+      for (int c = 0; c < 4; ++c) in[c][j] = quat[4 * b + c];
+      for (int c = 0; c < 3; ++c) {
+        in[4 + c][j] = w_body[3 * b + c];
+        in[7 + c][j] = inertia[3 * b + c];
+      }
+    }
+    // kGroups vectors of bodies side by side: each turn depends on the one before
+    // (angle, sine, new momentum), so one vector alone waits on that chain
+    for (int j0 = 0; j0 < kBlock; j0 += kGroups * kLanes) {
+      S q[kGroups][4], ang[kGroups][3], inr[kGroups][3];
+      for (int g = 0; g < kGroups; ++g) {
+        const int j = j0 + g * kLanes;
+        for (int c = 0; c < 4; ++c) q[g][c] = load<S>(&in[c][j]);
+        for (int c = 0; c < 3; ++c) {
+          inr[g][c] = load<S>(&in[7 + c][j]);
+          ang[g][c] = inr[g][c] * load<S>(&in[4 + c][j]);
+        }
+      }
+#pragma GCC unroll 5  // the axes become constants: every component stays in a register
+      for (int k = 0; k < 5; ++k) {
+        const int a = axes[k], i = (a + 1) % 3, l = (a + 2) % 3;
+        const E h = E(fractions[k]) * dt;
+#pragma GCC unroll 4
+        for (int g = 0; g < kGroups; ++g) {
+          S sh, ch;  // rigid._half_turn
+          sincos_lanes<E>(E(0.5) * h * ang[g][a] / inr[g][a], sh, ch);
+          const S co = E(1) - E(2) * sh * sh, si = E(2) * sh * ch;
+          const S ai = co * ang[g][i] + si * ang[g][l], al = co * ang[g][l] - si * ang[g][i];
+          ang[g][i] = ai;
+          ang[g][l] = al;
+          // q <- q (ch, sh e_a): rigid.quat_mul with three zero components
+          S t[4] = {ch, S{}, S{}, S{}};
+          t[1 + a] = sh;
+          const S* p = q[g];
+          const S w = p[0] * t[0] - p[1] * t[1] - p[2] * t[2] - p[3] * t[3];
+          const S x = p[0] * t[1] + p[1] * t[0] + p[2] * t[3] - p[3] * t[2];
+          const S y = p[0] * t[2] - p[1] * t[3] + p[2] * t[0] + p[3] * t[1];
+          const S z = p[0] * t[3] + p[1] * t[2] - p[2] * t[1] + p[3] * t[0];
+          q[g][0] = w, q[g][1] = x, q[g][2] = y, q[g][3] = z;
+        }
+      }
+      for (int g = 0; g < kGroups; ++g) {
+        const int j = j0 + g * kLanes;
+        const S* p = q[g];
+        const S norm = vsqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2] + p[3] * p[3]);
+        for (int c = 0; c < 4; ++c) store(&res[c][j], p[c] / norm);
+        for (int c = 0; c < 3; ++c) store(&res[4 + c][j], ang[g][c] / inr[g][c]);
+      }
+    }
+    for (int j = 0; j < m; ++j) {
+      for (int c = 0; c < 4; ++c) q_out[4 * (b0 + j) + c] = res[c][j];
+      for (int c = 0; c < 3; ++c) w_out[3 * (b0 + j) + c] = res[4 + c][j];
+    }
+  }
+}
+
+template <typename E>
+ffi::Error RunFreeRotation(ffi::RemainingArgs args, ffi::RemainingRets rets) {
+  auto in = [&](size_t i) { return args.get<ffi::AnyBuffer>(i).value(); };
+  auto out = [&](size_t i) { return rets.get<ffi::AnyBuffer>(i).value(); };
+  const auto dims = in(0).dimensions();  // quat: (B, 4) or (batch, B, 4)
+  const int64_t nb = dims.size() >= 2 ? dims[dims.size() - 2] : 0;
+  const int64_t batch = dims.size() == 3 ? dims[0] : 1;
+  for (int64_t k = 0; k < batch; ++k) {
+    free_rotation<E>(nb, data<E>(in(3))[k], data<E>(in(0)) + k * 4 * nb,
+                     data<E>(in(1)) + k * 3 * nb, data<E>(in(2)) + k * 3 * nb,
+                     data<E>(*out(0)) + k * 4 * nb, data<E>(*out(1)) + k * 3 * nb);
+  }
+  return ffi::Error::Success();
+}
+
+ffi::Error FreeRotation(ffi::RemainingArgs args, ffi::RemainingRets rets) {
+  if (args.size() != 4 || rets.size() != 2) {
+    return ffi::Error::InvalidArgument("jaxdem rotation kernel: expected 4 operands and 2 results");
+  }
+  return by_dtype(args, "jaxdem rotation kernel", [&](auto e) {
+    return RunFreeRotation<decltype(e)>(args, rets);
+  });
+}
+
 ffi::Error MemberMotion(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::RemainingRets rets) {
   if (args.size() != 7 || rets.size() != 5) {
     return ffi::Error::InvalidArgument("jaxdem member kernel: expected 7 operands and 5 results");
@@ -1208,3 +1370,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(
 XLA_FFI_DEFINE_HANDLER_SYMBOL(
     JaxdemBodySums, BodySums,
     ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().RemainingArgs().RemainingRets());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemFreeRotation, FreeRotation,
+                              ffi::Ffi::Bind().RemainingArgs().RemainingRets());

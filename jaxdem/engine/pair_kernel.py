@@ -68,10 +68,9 @@ def enabled() -> bool:
 
 def usable(mat, particles) -> bool:
     """Whether the kernel covers this call: :func:`enabled`, float32/64, scalar parameters."""
-    dtype = particles.radius.dtype
     return (
         enabled()
-        and dtype in (jnp.float32, jnp.float64)
+        and _ffi.one_float_dtype(particles.radius)
         and particles.radius.ndim == 1
         and all(jnp.ndim(leaf) == 0 for leaf in jax.tree.leaves(mat))
     )
@@ -166,14 +165,12 @@ def pair_forces(reference, model, cfg, mat, dt, particles, nbrs, hist):
 
 def walls_usable(walls, particles) -> bool:
     """Whether the kernel covers this wall list: :func:`enabled`, one dtype, per-wall materials."""
-    dtype = particles.radius.dtype
     arrays = (walls.point, walls.normal, walls.amplitude, walls.omega, walls.phase)
     return (
         enabled()
-        and dtype in (jnp.float32, jnp.float64)
+        and _ffi.one_float_dtype(particles.radius, *arrays)
         and particles.radius.ndim == 1
         and walls.count > 0
-        and all(a.dtype == dtype for a in arrays)
         and all(jnp.shape(leaf) == (walls.count,) for leaf in jax.tree.leaves(walls.material))
     )
 

@@ -21,7 +21,7 @@ from ..gravity.field import G_SI, Gravity, PointMasses, build_gravity_plan, poin
 from ..gravity.tree import needs_rebuild
 from ..neighbors import lists as nb
 from ..neighbors.lists import NeighborConfig, NeighborSearch
-from ..physics.bodies import bodies_from_members, contact_inertia, member_motion
+from ..physics.bodies import bodies_from_members, contact_inertia, member_arms, member_velocities
 from ..physics.contact import ContactModel
 from ..physics.material import Material
 from ..physics.rigid import RotationSolver, quat_rotate
@@ -743,9 +743,8 @@ def _with_bodies(state: State) -> State:
     bodies = bodies_from_members(
         pos, state.vel, state.spin, state.mass, state.radius, state.body, state.pos.dtype
     )
-    _, vel, spin, _ = member_motion(
-        bodies, state.body, bodies.com, bodies.vel, bodies.quat, bodies.spin()
-    )
+    arm = member_arms(bodies.offsets, state.body, bodies.quat)
+    vel, spin = member_velocities(state.body, bodies.vel, bodies.spin(), arm)
     return dataclasses.replace(
         state, bodies=bodies, vel=vel, spin=spin, contact_mass=bodies.mass[state.body]
     )

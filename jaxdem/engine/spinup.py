@@ -17,8 +17,8 @@ import dataclasses
 import jax.numpy as jnp
 from jax import Array
 
+from ..physics.bodies import member_arms, member_velocities
 from ..physics.rigid import quat_rotate_inverse
-from .body_kernel import member_motion
 from .state import State
 
 __all__ = ["pile_frame", "spin_up_kick"]
@@ -52,5 +52,6 @@ def spin_up_kick(state: State, dL) -> State:
     vel = b.vel + jnp.cross(dw, d_b)
     w_body = b.w_body + quat_rotate_inverse(b.quat, jnp.broadcast_to(dw, b.w_body.shape))
     bodies = dataclasses.replace(b, vel=vel, w_body=w_body)
-    _, v_i, w_i, _ = member_motion(bodies, state.body, b.com, vel, b.quat, bodies.spin())
+    arm = member_arms(b.offsets, state.body, b.quat)
+    v_i, w_i = member_velocities(state.body, vel, bodies.spin(), arm)
     return dataclasses.replace(state, vel=v_i, spin=w_i, bodies=bodies)

@@ -36,6 +36,7 @@ __all__ = [
     "bodies_from_members",
     "mass_properties",
     "contact_inertia",
+    "member_arms",
     "member_motion",
     "member_velocities",
     "body_sums",
@@ -195,18 +196,23 @@ def bodies_from_members(pos, vel, spin, mass, radius, body, dtype) -> Bodies:
     )
 
 
-def member_motion(bodies: Bodies, body: Array, com, vel, quat, spin_space, com_lo=None):
-    """Member positions, velocities, spins and lever arms ``(N, 3)`` of rigid bodies.
+def member_arms(offsets: Array, body: Array, quat: Array) -> Array:
+    """Lever arms ``r_i - r_A`` ``(N, 3)``: the body-frame ``offsets`` turned by
+    the orientation ``quat (B, 4)`` of each member's body."""
+    return quat_rotate(quat[body], offsets)
+
+
+def member_motion(offsets: Array, body: Array, com, com_lo, vel, quat, spin_space):
+    """Member positions, velocities, spins and lever arms ``(N, 3)`` of rigid bodies
+    (``offsets (N, 3)`` in the body frame, ``body (N,)`` their ids, the rest ``(B, ...)``).
 
     Positions are a float pair ``(pos, pos_lo)`` from the centres of mass
-    ``com + com_lo`` (``com_lo`` defaults to the bodies' own).
+    ``com + com_lo``.
     """
-    arm = quat_rotate(quat[body], bodies.offsets)
-    w = spin_space[body]
-    com_lo = bodies.com_lo if com_lo is None else com_lo
+    arm = member_arms(offsets, body, quat)
     hi, err = fp.two_sum(com[body], arm)
     pos = fp.fast_two_sum(hi, err + com_lo[body])
-    return pos, vel[body] + jnp.cross(w, arm), w, arm
+    return (pos, *member_velocities(body, vel, spin_space, arm), arm)
 
 
 def member_velocities(body: Array, vel, spin_space, arm):
