@@ -1073,12 +1073,14 @@ void members_sum(int64_t begin, int64_t n, int64_t nb, const E* force, const E* 
 
 // Under vmap every operand and result has a leading batch axis
 // (vmap_method="broadcast_all"); members are evaluated one after another. From
-// 2 x kThreadedPairs members on, each is split in two halves at a block boundary,
+// kThreadedPairs members on, each is split in two halves at a block boundary,
 // the second on one of XLA's threads (``share``); the second half's body sums go
 // to their own rows and are added in a fixed order, so the bits do not depend on
-// which thread ran what.
+// which thread ran what. (From 4096 rather than 8192: 3-10% off the step of the
+// settled cubes, 6400 members; a split rotation of the bodies gained nothing,
+// benchmarks/README.md, "The rotation in the kernel's library".)
 inline int64_t member_split(int64_t n) {
-  return n < 2 * kThreadedPairs ? n : (n / 2 + kBlock - 1) / kBlock * kBlock;
+  return n < kThreadedPairs ? n : (n / 2 + kBlock - 1) / kBlock * kBlock;
 }
 
 template <typename E>
