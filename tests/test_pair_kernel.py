@@ -500,6 +500,10 @@ def test_rotation_kernel_matches_the_splitting_solver(dtype):
     g_kernel = jax.grad(lambda *a: outcome(body_kernel.rotate_bodies, *a), (0, 1, 2))(*args)
     g_law = jax.grad(lambda *a: outcome(rigid.rotate_bodies, *a), (0, 1, 2))(*args)
     _assert_close(g_law, g_kernel, TOL[dtype])
+    tangent = tuple(jnp.ones_like(a) for a in args)
+    _, t_kernel = jax.jvp(lambda *a: outcome(body_kernel.rotate_bodies, *a), args, tangent)
+    _, t_law = jax.jvp(lambda *a: outcome(rigid.rotate_bodies, *a), args, tangent)
+    _assert_close(t_law, t_kernel, TOL[dtype])
     steps = jnp.asarray([0.005, 0.02], dtype)
     batched = jax.vmap(lambda h: kernel(q, w, inertia, h))(steps)
     for i, h in enumerate(steps):
