@@ -148,7 +148,7 @@ def _step_bodies(state: State, params: Params, system: System, field_step) -> St
         b, com=com, com_lo=com_lo, vel=vel, quat=quat, w_body=w_body, force=force, torque=torque
     )
     # the orientation, so the lever arms, are those the forces were evaluated with
-    v_i, w_i = member_velocities(state.body, vel, quat_rotate(quat, w_body), arm)
+    v_i, w_i = member_velocities(state.body, vel, bodies.spin(), arm)
     return dataclasses.replace(
         moved,
         vel=v_i,
@@ -259,8 +259,8 @@ def field_kick(state: State, field: Array, h) -> State:
         )
         vel = b.vel + h * f / b.mass[:, None]
         w_body = spin_from_momentum(b, b.quat, momentum_of(b, b.quat, b.w_body) + h * t)
-        v_i, w_i = member_velocities(state.body, vel, quat_rotate(b.quat, w_body), arm)
         bodies = dataclasses.replace(b, vel=vel, w_body=w_body)
+        v_i, w_i = member_velocities(state.body, vel, bodies.spin(), arm)
         state = dataclasses.replace(state, vel=v_i, spin=w_i, bodies=bodies)
     if state.points is not None:
         pts = state.points
