@@ -136,6 +136,57 @@ def test_kernel_matches_the_jax_law(dtype, model, layout):
         np.testing.assert_array_equal(a, b)
 
 
+def _springs(hist, rolling, twisting):
+    """``hist`` holding the rolling and twisting springs only where asked for."""
+    return hist._replace(
+        roll=hist.roll if rolling else None, twist=hist.twist if twisting else None
+    )
+
+
+@needs_kernel
+@pytest.mark.parametrize(
+    "model", MODELS, ids=lambda m: f"{m.friction}-{m.rolling}-{m.twisting}-{m.onset}"
+)
+def test_history_of_the_terms_in_use(model):
+    """A history without the springs of the terms that are off (what a simulation
+    holds): the kernel gives the law's results, with the springs it was given and
+    no others, and the same forces and slips as with all seven columns. A history
+    that lacks the springs of a term that is on starts them at zero, in both."""
+    particles, nbrs, hist, mat, dt = _case("float32", n=600)
+    cfg = _config(nbrs.lo.shape[0])
+    fitted = _springs(hist, model.rolling, model.twisting)
+    ref = forces.pair_forces_law(model, cfg, mat, dt, particles, nbrs, fitted)
+    got = jax.jit(lambda *a: pair_kernel._call(model, cfg, *a))(
+        mat, dt, particles, nbrs.lo, nbrs.hi, fitted
+    )
+    assert (got[2].roll is None) == (not model.rolling)
+    assert (got[2].twist is None) == (not model.twisting)
+    _assert_close(ref, got, TOL["float32"])
+    full = pair_kernel._call(model, cfg, mat, dt, particles, nbrs.lo, nbrs.hi, hist)
+    for a, b in zip(jax.tree.leaves((got[:2], got[2].slip, got[3:])),
+                    jax.tree.leaves((full[:2], full[2].slip, full[3:])), strict=True):  # fmt: skip
+        np.testing.assert_array_equal(a, b)  # the absent springs changed nothing
+    bare = _springs(hist, False, False)
+    zeros = ContactHistory.zeros(hist.slip.x.shape, hist.slip.x.dtype)._replace(slip=hist.slip)
+    for law in (forces.pair_forces_law, forces.pair_forces):
+        started = law(model, cfg, mat, dt, particles, nbrs, bare)
+        _assert_close(law(model, cfg, mat, dt, particles, nbrs, _springs(zeros, model.rolling,
+                                                                          model.twisting)),
+                      started, 0.0)  # fmt: skip
+
+
+@needs_kernel
+@pytest.mark.parametrize("model", MODELS[:2], ids=["off", "on"])
+def test_wall_history_of_the_terms_in_use(model):
+    walls, particles, nbrs, hist, dt = _wall_case("float32", n=400)
+    fitted = _springs(hist, model.rolling, model.twisting)
+    args = (model, walls, jnp.float32(0.01), dt, particles, nbrs, fitted, 1)
+    ref = forces._wall_forces_law(*args)
+    got = forces.wall_forces(*args)
+    assert (got[2].roll is None) == (not model.rolling)
+    _assert_close(ref, got, TOL["float32"])
+
+
 @needs_kernel
 def test_small_lists_and_empty_lists():
     """Below the threaded size one pass; a list with no pair gives zeros."""

@@ -1,7 +1,9 @@
 """The driver's guards: overlap warnings and errors, bad input, snapshots and resume."""
 
+import dataclasses
 import warnings
 
+import jax
 import numpy as np
 import pytest
 
@@ -114,3 +116,78 @@ def test_callback_after_every_chunk_without_save_every():
     seen = []
     sim.run(500, chunk=100, progress=False, callback=lambda s: seen.append(int(s.state.step_count)))
     assert seen == [100, 200, 300, 400, 500]
+
+
+def _touching_lattice(model=None, **material):
+    """48 spheres pressed together in a box, moving: contacts with slip from the first step."""
+    mat = jd.Material(k_n=2e4, e_n=0.5, mu_s=0.5, **material)
+    grid = np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3)[:48]
+    spacing = 2 * R * (1 - 5e-3)  # overlaps of 1% of a radius, held by the side walls
+    pos = R * (1 - 5e-3) + grid * spacing
+    vel = np.random.default_rng(2).normal(0.0, 0.01, pos.shape)
+    side = 2 * R * (1 - 5e-3) + 3 * spacing
+    walls = jd.box((0, 0, 0), (side, side, 1.0), mat)
+    return jd.Simulation.create(
+        pos, R, density=RHO, velocities=vel, material=mat, walls=walls, gravity=(0, 0, -9.81),
+        dt=2e-6, model=model,
+    )  # fmt: skip
+
+
+def _with_all_springs(sim):
+    """``sim`` whose history also holds zero rolling and twisting springs (all seven)."""
+    from jaxdem.engine.state import Contacts
+    from jaxdem.physics.contact import ContactHistory
+
+    def full(h):
+        return ContactHistory.zeros(h.slip.x.shape, h.slip.x.dtype)._replace(slip=h.slip)
+
+    c = sim.state.contacts
+    state = dataclasses.replace(sim.state, contacts=Contacts(full(c.pairs), full(c.walls)))
+    return dataclasses.replace(sim, state=state)
+
+
+def _same(a, b):
+    assert jax.tree.structure(a.state) == jax.tree.structure(b.state)
+    for x, y in zip(jax.tree.leaves(a.state), jax.tree.leaves(b.state), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_the_history_holds_the_springs_of_the_terms_in_use(tmp_path):
+    """With rolling and twisting switched off the contact history is the tangential
+    spring alone (three arrays per list entry, not seven), and the run is the one
+    all seven would give, bit for bit. Where a term follows its parameter (the
+    default) the springs are held, since a traced parameter turns it on; a term
+    switched on later starts its springs at zero; snapshots keep what the run
+    holds."""
+    default = _touching_lattice()
+    assert default.state.contacts.pairs.roll is not None
+    assert default.state.contacts.walls.twist is not None
+    sim = _touching_lattice(jd.ContactModel(rolling=False, twisting=False))
+    for h in (sim.state.contacts.pairs, sim.state.contacts.walls):
+        assert h.roll is None and h.twist is None
+    assert _touching_lattice(jd.ContactModel(twisting=False)).state.contacts.pairs.roll is not None
+    a = sim.run(300, progress=False)
+    assert int(a.state.diagnostics.n_pair_contacts) > 20
+    assert float(np.abs(np.asarray(a.state.contacts.pairs.slip.x)).max()) > 0
+    assert a.state.contacts.pairs.roll is None
+    for other in (_with_all_springs(sim), default):  # mu_r = mu_t = 0: the same run
+        b = other.run(300, progress=False)
+        for x, y in ((a.state.pos, b.state.pos), (a.state.vel, b.state.vel),
+                     (a.state.contacts.pairs.slip.x, b.state.contacts.pairs.slip.x),
+                     (a.state.contacts.walls.slip.z, b.state.contacts.walls.slip.z)):  # fmt: skip
+            np.testing.assert_array_equal(x, y)
+
+    # the system replaced by one with rolling friction: the springs start at zero
+    on = dataclasses.replace(a.system, model=jd.ContactModel(twisting=False))
+    rolling = dataclasses.replace(a, params=jd.set_param(a.params, "mu_r", 0.1), system=on)
+    c = rolling.run(200, progress=False)
+    assert c.state.contacts.pairs.roll is not None and c.state.contacts.pairs.twist is None
+    assert float(np.abs(np.asarray(c.state.contacts.pairs.roll.x)).max()) > 0
+    d = _with_all_springs(rolling).run(200, progress=False)
+    for x, y in ((c.state.pos, d.state.pos), (c.state.spin, d.state.spin),
+                 (c.state.contacts.pairs.roll.y, d.state.contacts.pairs.roll.y)):  # fmt: skip
+        np.testing.assert_array_equal(x, y)
+
+    for one in (a, c, default):
+        back, _ = jd.load_simulation(jd.save_simulation(tmp_path / "s.h5", one))
+        _same(back, one)

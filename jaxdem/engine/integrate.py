@@ -62,7 +62,7 @@ def _rebuild(state: State, pos, wall_pos, params: Params, system: System, reach)
     # XLA can then write it over the old list's buffer, instead of copying the old
     # list through the step that keeps it (twice per step; benchmarks/README.md,
     # "Scale"). ``lo`` is never negative, so this is ``fresh.lo``, ``fresh.hi``.
-    after = pairs.twist[:1] != pairs.twist[:1]  # a NaN test XLA cannot fold away
+    after = pairs.slip.x[:1] != pairs.slip.x[:1]  # a NaN test XLA cannot fold away
     late = lambda a: jnp.where(after & (a < 0), 0, a)  # noqa: E731
     fresh = eqx.tree_at(lambda s: (s.lo, s.hi), fresh, (late(fresh.lo), late(fresh.hi)))
     return fresh, Contacts(pairs=pairs, walls=walls)
@@ -233,6 +233,7 @@ def step(state: State, params: Params, system: System) -> State:
     :func:`impulse_step` (``k`` steps at once) instead.
     """
     system = resolved(system, params)
+    state = with_springs(state, system.model)
     if system.gravity is not None and system.gravity.every > 1:
         raise InputError(
             f"Gravity(every={system.gravity.every}) kicks with the field every "
@@ -279,6 +280,7 @@ def impulse_step(state: State, params: Params, system: System) -> State:
     ``k dt`` at once. With ``every == 1`` this is plain :func:`step`.
     """
     system = resolved(system, params)
+    state = with_springs(state, system.model)
     g = system.gravity
     if g is None or g.every == 1:
         return _step(state, params, system, inline=g is not None)
@@ -307,9 +309,42 @@ def _impulse(state: State, params: Params, system: System, k: int) -> State:
     return field_kick(state, field, h)
 
 
-def initial_history(cfg, dtype) -> Contacts:
-    """Zero history for the pair and wall lists of ``cfg`` (a NeighborConfig)."""
+def initial_history(cfg, dtype, *, rolling: bool = True, twisting: bool = True) -> Contacts:
+    """Zero history for the pair and wall lists of ``cfg`` (a NeighborConfig).
+
+    The rolling and twisting springs only where asked for (see :func:`with_springs`).
+    """
+    springs = dict(rolling=rolling, twisting=twisting)
     return Contacts(
-        pairs=ContactHistory.zeros((cfg.pair_capacity,), dtype),
-        walls=ContactHistory.zeros((cfg.wall_capacity,), dtype),
+        pairs=ContactHistory.zeros((cfg.pair_capacity,), dtype, **springs),
+        walls=ContactHistory.zeros((cfg.wall_capacity,), dtype, **springs),
     )
+
+
+def with_springs(state: State, model) -> State:
+    """``state`` with zero rolling and twisting springs for the terms ``model`` (resolved) uses.
+
+    A history holds the springs of every term its model does not switch off:
+    ``ContactModel(rolling=False, twisting=False)`` keeps three history arrays
+    per list entry instead of seven (less memory, and less for the step to read
+    and write; ``benchmarks/README.md``, "History for the terms in use"). A state
+    made under such a model and stepped under one that uses the term (the
+    system replaced) gets the springs here, at zero, as a new contact does. Costs
+    nothing when the history holds them; called at the entry of every program
+    that steps (:func:`step`, :func:`impulse_step`, the driver's scans). Springs
+    are never dropped, so a step returns the structure it was given.
+    """
+
+    def fit(hist: ContactHistory) -> ContactHistory:
+        zero = lambda: jnp.zeros_like(hist.slip.x)  # noqa: E731
+        if model.rolling and hist.roll is None:
+            hist = hist._replace(roll=type(hist.slip)(zero(), zero(), zero()))
+        if model.twisting and hist.twist is None:
+            hist = hist._replace(twist=zero())
+        return hist
+
+    c = state.contacts
+    fitted = Contacts(pairs=fit(c.pairs), walls=fit(c.walls))
+    if jax.tree.structure(fitted) == jax.tree.structure(c):
+        return state
+    return dataclasses.replace(state, contacts=fitted)

@@ -406,7 +406,8 @@ void pairs(const Options& o, const Inputs<E>& in, int64_t q_begin, int64_t q_end
     int listed = 0;  // a block of empty entries (the lists' unused tail) gives zeros
     for (int j = 0; j < m; ++j) listed |= (lo_id[q0 + j] < n) | (hi_id[q0 + j] < n);
     if (!listed) {
-      for (int k = 0; k < 7; ++k) std::memset(out_hist[k] + q0, 0, sizeof(E) * m);
+      for (int k = 0; k < 7; ++k)
+        if (out_hist[k]) std::memset(out_hist[k] + q0, 0, sizeof(E) * m);
       continue;
     }
     for (int j = 0; j < kBlock; ++j) {  // past the end: empty entries
@@ -430,12 +431,14 @@ void pairs(const Options& o, const Inputs<E>& in, int64_t q_begin, int64_t q_end
       b.ma[j] = mass[pa];
       b.mb[j] = mass[pb];
     }
-    for (int k = 0; k < 7; ++k) {
-      std::memcpy(b.hist[k], hist[k] + q0, sizeof(E) * m);
-      std::memset(b.hist[k] + m, 0, sizeof(E) * (kBlock - m));
+    for (int k = 0; k < 7; ++k) {  // an absent spring is zero (its term is off)
+      const int held = hist[k] ? m : 0;
+      if (held) std::memcpy(b.hist[k], hist[k] + q0, sizeof(E) * held);
+      std::memset(b.hist[k] + held, 0, sizeof(E) * (kBlock - held));
     }
     evaluate<E, kRolling, kTwisting, kCundall>(o, par, b);
-    for (int k = 0; k < 7; ++k) std::memcpy(out_hist[k] + q0, b.hist[k], sizeof(E) * m);
+    for (int k = 0; k < 7; ++k)
+      if (out_hist[k]) std::memcpy(out_hist[k] + q0, b.hist[k], sizeof(E) * m);
     // segment sums over the pair ends (out-of-range ends dropped), and the tally;
     // the lists run lo by lo, so lo's sums are kept in registers along a run
     int64_t run = -1;
@@ -626,8 +629,12 @@ void columns(X& x, In in, Out out, int64_t b, int64_t n, int64_t q) {
   x.radius = data<E>(in(4)) + b * n;
   x.radius_lo = data<E>(in(5)) + b * n;
   x.mass = data<E>(in(6)) + b * n;
-  for (int k = 0; k < 7; ++k) x.hist[k] = data<E>(in(9 + k)) + b * q;
-  for (int k = 0; k < 7; ++k) x.out_hist[k] = data<E>(*out(6 + k)) + b * q;
+  // a spring the history does not hold (its term off) is an empty column: null
+  for (int k = 0; k < 7; ++k) {
+    const bool held = in(9 + k).element_count() > 0;
+    x.hist[k] = held ? data<E>(in(9 + k)) + b * q : nullptr;
+    x.out_hist[k] = held ? data<E>(*out(6 + k)) + b * q : nullptr;
+  }
 }
 
 template <typename E>
@@ -760,7 +767,8 @@ void walls(const Options& o, const WallMember<E>& x, int64_t q_begin, int64_t q_
     int listed = 0;  // a block of empty entries (the list's unused tail): out of reach
     for (int j = 0; j < m; ++j) listed |= x.wall_p[q0 + j] < n;
     if (!listed) {
-      for (int k = 0; k < 7; ++k) std::memset(x.out_hist[k] + q0, 0, sizeof(E) * m);
+      for (int k = 0; k < 7; ++k)
+        if (x.out_hist[k]) std::memset(x.out_hist[k] + q0, 0, sizeof(E) * m);
       continue;
     }
     for (int j = 0; j < kBlock; ++j) {  // past the end: empty entries
@@ -782,12 +790,14 @@ void walls(const Options& o, const WallMember<E>& x, int64_t q_begin, int64_t q_
       b.m[j] = x.mass[i];
       for (int c = 0; c < 8; ++c) b.prm[c][j] = table[8 * k + c];
     }
-    for (int k = 0; k < 7; ++k) {
-      std::memcpy(b.hist[k], x.hist[k] + q0, sizeof(E) * m);
-      std::memset(b.hist[k] + m, 0, sizeof(E) * (kBlock - m));
+    for (int k = 0; k < 7; ++k) {  // an absent spring is zero (its term is off)
+      const int held = x.hist[k] ? m : 0;
+      if (held) std::memcpy(b.hist[k], x.hist[k] + q0, sizeof(E) * held);
+      std::memset(b.hist[k] + held, 0, sizeof(E) * (kBlock - held));
     }
     evaluate_walls<E, kRolling, kTwisting, kCundall>(o, x.dt, b);
-    for (int k = 0; k < 7; ++k) std::memcpy(x.out_hist[k] + q0, b.hist[k], sizeof(E) * m);
+    for (int k = 0; k < 7; ++k)
+      if (x.out_hist[k]) std::memcpy(x.out_hist[k] + q0, b.hist[k], sizeof(E) * m);
     for (int j = 0; j < m; ++j) {
       const int64_t id = x.wall_p[q0 + j];
       if (id < 0 || id >= n) continue;  // segment sums drop out-of-range entries

@@ -111,8 +111,13 @@ def _contacts(target, ids, extra, model, groups, particles, hist, **attrs):
     ``(N, 3)`` rows, as the state holds them), the list's two index columns
     ``ids``, its history, then ``extra``; ``attrs`` beyond the contact model's.
     """
-    dtype = particles.radius.dtype
-    n, q = particles.radius.shape[0], hist.twist.shape[0]
+    dtype, n = particles.radius.dtype, particles.radius.shape[0]
+    hist = _springs_of(hist, model)
+    # a spring the history does not hold is an empty column, which the kernel skips
+    empty = jnp.zeros((0,), dtype)
+    roll = (empty,) * 3 if hist.roll is None else (hist.roll.x, hist.roll.y, hist.roll.z)
+    columns = (hist.slip.x, hist.slip.y, hist.slip.z, *roll,
+               empty if hist.twist is None else hist.twist)  # fmt: skip
     if particles.rows is None:
         rows = tuple(v.stack(axis=1) for v in particles[:4])
     else:
@@ -121,13 +126,13 @@ def _contacts(target, ids, extra, model, groups, particles, hist, **attrs):
         *rows,
         particles.radius, particles.radius_lo, particles.mass,
         *(i.astype(jnp.int32) for i in ids),
-        hist.slip.x, hist.slip.y, hist.slip.z, hist.roll.x, hist.roll.y, hist.roll.z, hist.twist,
+        *columns,
         *extra,
     )  # fmt: skip
     tally = (groups,) if groups > 1 else ()
     shapes = (
         [jax.ShapeDtypeStruct((n,), dtype)] * 6
-        + [jax.ShapeDtypeStruct((q,), dtype)] * 7
+        + [jax.ShapeDtypeStruct(c.shape, dtype) for c in columns]
         + [jax.ShapeDtypeStruct(tally, jnp.int32), jax.ShapeDtypeStruct(tally, dtype)]
     )
     # The history is updated in place (each entry is read before it is written).
@@ -145,8 +150,22 @@ def _contacts(target, ids, extra, model, groups, particles, hist, **attrs):
         **attrs,
     )
     V3 = type(particles.pos)
-    new_hist = type(hist)(V3(*out[6:9]), V3(*out[9:12]), out[12])
+    new_hist = type(hist)(
+        V3(*out[6:9]),
+        None if hist.roll is None else V3(*out[9:12]),
+        None if hist.twist is None else out[12],
+    )
     return V3(*out[0:3]), V3(*out[3:6]), new_hist, out[13], out[14]
+
+
+def _springs_of(hist, model):
+    """``hist`` with zero springs for the terms ``model`` uses and it lacks (as the law)."""
+    zero = lambda: jnp.zeros_like(hist.slip.x)  # noqa: E731
+    if model.rolling and hist.roll is None:
+        hist = hist._replace(roll=type(hist.slip)(zero(), zero(), zero()))
+    if model.twisting and hist.twist is None:
+        hist = hist._replace(twist=zero())
+    return hist
 
 
 def pair_forces(reference, model, cfg, mat, dt, particles, nbrs, hist):

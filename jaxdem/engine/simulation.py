@@ -520,6 +520,7 @@ class Simulation(eqx.Module):
         # 2. Build: arrays, bodies, lists (compiled), then the checks that need them.
         state = state_of(arrays)
         del arrays  # its float64 host copies, before the build's peak
+        state = _springs_of(state, model)
         if body_ids is not None:
             state = _with_bodies(state)
         walls = no_walls(material) if walls is None else walls
@@ -665,6 +666,26 @@ _build_jit = jax.jit(nb.build, static_argnums=3)
 # raised the peak memory of creating 3.4e5 spheres by a third).
 _remap_jit = jax.jit(nb.remap_history, static_argnums=4)
 _step_jit = jit(impulse_step)
+
+
+def _springs_of(state: State, model: ContactModel) -> State:
+    """``state`` whose history drops the springs of the terms ``model`` switches off.
+
+    ``ContactModel(rolling=False, twisting=False)``: three history arrays per
+    list entry instead of seven. Where a term follows its parameter (``None``)
+    the springs stay: a traced ``mu_r`` turns the term on.
+    """
+    if model.rolling is not False and model.twisting is not False:
+        return state
+
+    def drop(h):
+        return h._replace(
+            roll=None if model.rolling is False else h.roll,
+            twist=None if model.twisting is False else h.twist,
+        )
+
+    c = state.contacts
+    return dataclasses.replace(state, contacts=type(c)(pairs=drop(c.pairs), walls=drop(c.walls)))
 
 
 def _zeros(hist, size: int):

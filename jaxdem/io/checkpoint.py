@@ -122,7 +122,7 @@ def save_simulation(path, sim: Simulation, attrs: dict | None = None) -> Path:
 
 
 def _template(
-    n: int, n_walls: int, system: System, dtype, n_bodies=None, n_points=None
+    n: int, n_walls: int, system: System, dtype, n_bodies=None, n_points=None, springs=None
 ) -> Simulation:
     state = make_state(np.arange(3 * n).reshape(n, 3), 1.0, masses=1.0, dtype=dtype)
     if n_bodies is not None:
@@ -138,7 +138,9 @@ def _template(
         )
     cfg = system.neighbors
     state = dataclasses.replace(
-        state, nbrs=nb.empty(n, cfg, n_walls, dtype), contacts=initial_history(cfg, dtype)
+        state,
+        nbrs=nb.empty(n, cfg, n_walls, dtype),
+        contacts=initial_history(cfg, dtype, **(springs or {})),
     )
     w = n_walls
     ones = np.ones((w,))
@@ -175,6 +177,11 @@ def load_simulation(path) -> tuple[Simulation, dict]:
         np.dtype(meta["dtype"]),
         meta.get("n_bodies"),
         meta.get("n_points"),
+        # the springs the run held (a term that is off has none)
+        springs=dict(
+            rolling="state/contacts/pairs/roll/x" in arrays,
+            twisting="state/contacts/pairs/twist" in arrays,
+        ),
     )
     out = []
     for prefix, tree in (("state", template.state), ("params", template.params)):

@@ -86,19 +86,25 @@ class ContactHistory(NamedTuple):
     """State carried with a contact from step to step.
 
     slip: :class:`V3` tangential spring displacement S [m].
-    roll: :class:`V3` accumulated rolling angle theta_r [rad].
-    twist: accumulated twisting angle phi [rad].
+    roll: :class:`V3` accumulated rolling angle theta_r [rad], or ``None`` where
+        the rolling term is off (a simulation holds only the springs its model
+        uses: :func:`jaxdem.engine.integrate.fitted_history`).
+    twist: accumulated twisting angle phi [rad], or ``None`` where the twisting
+        term is off.
     """
 
     slip: V3
-    roll: V3
-    twist: Array
+    roll: V3 | None
+    twist: Array | None
 
     @staticmethod
-    def zeros(shape, dtype) -> ContactHistory:
+    def zeros(shape, dtype, *, rolling: bool = True, twisting: bool = True) -> ContactHistory:
+        """Zero history of ``shape``; the rolling and twisting springs only if asked for."""
         shape = tuple(shape)
         return ContactHistory(
-            V3.zeros(shape, dtype), V3.zeros(shape, dtype), jnp.zeros(shape, dtype)
+            V3.zeros(shape, dtype),
+            V3.zeros(shape, dtype) if rolling else None,
+            jnp.zeros(shape, dtype) if twisting else None,
         )
 
 
@@ -172,7 +178,8 @@ def contact_law(
         f_t: its tangential part, whose torque on each body is taken at the
             contact point by the caller [N].
         moment: rolling + twisting moment on p [N m] (n receives ``-moment``).
-        hist: updated :class:`ContactHistory` (zero where not in contact).
+        hist: updated :class:`ContactHistory` (zero where not in contact), with the
+            springs ``hist`` holds and those the model uses.
     """
     n_hat, x = geom.n_hat, geom.overlap
     touching = x > 0
@@ -223,8 +230,10 @@ def contact_law(
 
     moment = f_t * 0.0
     roll, twist = hist.roll, hist.twist
+    zero = f_t * 0.0
     br = mat.beta * geom.r_eff
     if model.rolling:
+        roll = zero if roll is None else roll  # a history without the spring: it starts at 0
         v_r = V.project_tangent(geom.w_rel, n_hat) + V.cross(n_hat, u_t) * geom.arm_coef
         roll = V.project_tangent(_carry(roll, n_hat, spin_angle) + v_r * dt, n_hat)
         k_r = mat.k_n * br**2
@@ -233,7 +242,7 @@ def contact_law(
         moment = moment + m_r
     if model.twisting:
         w_tw = V.dot(geom.w_rel, n_hat)
-        twist = twist + w_tw * dt
+        twist = (0.0 if twist is None else twist) + w_tw * dt
         k_q = 2.0 * mat.k_t * br**2
         c_q = 2.0 * c_t * br**2
         trial = k_q * twist + c_q * w_tw
@@ -244,13 +253,12 @@ def contact_law(
 
     if model.rolling or model.twisting:
         moment, roll, twist = _fusion.stage((moment, roll, twist))
-    zero = f_t * 0.0
     force = V.where(touching, f_n + f_t, zero)
     f_t = V.where(touching, f_t, zero)
     moment = V.where(touching, moment, zero)
     new_hist = ContactHistory(
         V.where(touching, slip, zero),
-        V.where(touching, roll, zero),
-        jnp.where(touching, twist, 0.0),
+        None if roll is None else V.where(touching, roll, zero),
+        None if twist is None else jnp.where(touching, twist, 0.0),
     )
     return force, f_t, moment, new_hist
