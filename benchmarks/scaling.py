@@ -16,6 +16,13 @@ p of the cost of a step, ``~ N^p``, between the smallest and the largest
 size (1.0: linear; the issue's goal is p <= 1.02).
 
     python benchmarks/scaling.py [--sizes 1e4,1e5,1e6] [--chunk 200] [--vs-liggghts] [--quick]
+        [--springs used|all]
+
+``--springs used`` (default): rolling and twisting friction switched off
+(``ContactModel(rolling=False, twisting=False)``), the law of LIGGGHTS' input,
+so the contact history is the tangential spring alone (three arrays per list
+entry); ``all``: the default model, whose history also holds the rolling and
+twisting springs (seven arrays), the layout of every figure before 2026-12-25.
 
 ``--vs-liggghts``: at the sizes up to 2e5 (10^4 and 10^5 by default),
 LIGGGHTS on one core runs the same box (``peers/scaling/in.periodic``,
@@ -63,13 +70,17 @@ def lattice(n_side: int):
     return pos, vel, n_side * SPACING, dt
 
 
-def build(n_side: int, dtype):
+def build(n_side: int, dtype, springs: str = "used"):
+    """The periodic box; ``springs="used"``: rolling and twisting switched off, as in
+    LIGGGHTS' input (the history holds the tangential spring alone); ``"all"``: the
+    default model, whose history also holds the rolling and twisting springs."""
     import jaxdem as jd
 
     pos, vel, side, dt = lattice(n_side)
+    model = jd.ContactModel(rolling=False, twisting=False) if springs == "used" else None
     return jd.Simulation.create(
         pos, R, density=RHO, velocities=vel, material=jd.Material(k_n=K_N, e_n=0.5, mu_s=0.5),
-        dt=dt, periodic_box=(side, side, side), dtype=dtype,
+        dt=dt, periodic_box=(side, side, side), dtype=dtype, model=model,
     )  # fmt: skip
 
 
@@ -122,7 +133,7 @@ def liggghts(n_side: int, steps: int, warm: int = 200) -> dict | str:
             "n_contacts": round(float(last[-1][3]) / 2)}  # fmt: skip
 
 
-def one(n: int, chunk: int, repeats: int, dtype_name: str) -> dict:
+def one(n: int, chunk: int, repeats: int, dtype_name: str, springs: str = "used") -> dict:
     """Measure one size in this process."""
     import dataclasses
 
@@ -138,7 +149,7 @@ def one(n: int, chunk: int, repeats: int, dtype_name: str) -> dict:
     base = peak_rss_mb()
     n_side = max(round(n ** (1 / 3)), 2)
     t0 = time.perf_counter()
-    sim = build(n_side, dtype)
+    sim = build(n_side, dtype, springs)
     jax.block_until_ready(sim.state.pos)
     create_s = time.perf_counter() - t0
 
@@ -193,6 +204,7 @@ def one(n: int, chunk: int, repeats: int, dtype_name: str) -> dict:
     rss = peak_rss_mb()
     return {
         "n_spheres": n_real,
+        "springs": springs,
         "create_s": round(create_s, 2),
         "first_chunk_s": round(first_s, 2),
         "compile_s": round(compile_s, 2),
@@ -216,16 +228,20 @@ def main():
     parser.add_argument("--one", type=float, default=None, help="measure one size here")
     parser.add_argument("--vs-liggghts", action="store_true",
                         help="time LIGGGHTS too, at the sizes up to 2e5")  # fmt: skip
+    parser.add_argument("--springs", choices=("used", "all"), default="used",
+                        help="the contact history: the tangential spring alone, as LIGGGHTS' "
+                             "law (used), or with rolling and twisting springs (all)")  # fmt: skip
     args = parser.parse_args()
     if args.one is not None:
-        print(json.dumps(one(int(args.one), args.chunk, args.repeats, args.dtype)))
+        print(json.dumps(one(int(args.one), args.chunk, args.repeats, args.dtype, args.springs)))
         return
     sizes = args.sizes or ("2e3,16e3" if args.quick else "1e4,1e5,1e6")
     sizes = [int(float(s)) for s in sizes.split(",")]
     rows = []
     for n in sizes:
         cmd = [sys.executable, str(Path(__file__).resolve()), "--one", str(n), "--chunk",
-               str(args.chunk), "--repeats", str(args.repeats), "--dtype", args.dtype]  # fmt: skip
+               str(args.chunk), "--repeats", str(args.repeats), "--dtype", args.dtype,
+               "--springs", args.springs]  # fmt: skip
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
             rows.append({"n_requested": n, "error": proc.stderr.strip().splitlines()[-1:]})
@@ -255,7 +271,8 @@ def main():
             b["n_spheres"] / a["n_spheres"]
         )
     emit({"bench": "scaling", "device": device_kind(), "dtype": args.dtype,
-          "sizes": rows, "cost_exponent": None if exponent is None else round(exponent, 3),
+          "springs": args.springs, "sizes": rows,
+          "cost_exponent": None if exponent is None else round(exponent, 3),
           "cost_ratio_largest_to_smallest": None if len(ok) < 2 else round(
               ok[-1]["us_per_particle_step"] / ok[0]["us_per_particle_step"], 3)})  # fmt: skip
 

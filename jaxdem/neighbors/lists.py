@@ -391,20 +391,29 @@ def _candidates_brute(n):
 def _flatten_pairs(idx, capacity):
     """The valid slots of ``idx`` ``(K, N)`` as a flat ``(capacity,)`` list, ``p``-major.
 
-    Returns ``lo``, ``hi`` and the number of pairs. Each entry's place is its
-    column's first place (a prefix sum over the ``N`` columns) plus its rank
-    in the column, so no array of ``K N`` ranks is summed.
+    Returns ``lo``, ``hi`` and the number of pairs. Each place of the list
+    finds its column by a binary search in the prefix sum of the columns'
+    counts, and its entry as the column's valid slot of its rank (slots may
+    have holes, :func:`_drop_repeats`): every temporary is one value per
+    place, none per slot. A scatter of the slots to their places held three
+    ``(K, N)`` arrays (140 B per sphere at ``K = 8``, against 60;
+    ``benchmarks/README.md``, "History for the terms in use").
     """
     k, n = idx.shape
-    valid = idx < n
-    rank = jnp.cumsum(valid, axis=0, dtype=jnp.int32) - 1  # within the column
-    per = rank[-1] + 1
-    first = jnp.cumsum(per) - per
-    target = jnp.where(valid, first[None, :] + rank, capacity)  # out of range: dropped
-    own = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[None, :], (k, n))
-    lo = jnp.full((capacity,), n, jnp.int32).at[target].set(own, mode="drop")
-    hi = jnp.full((capacity,), n, jnp.int32).at[target].set(idx, mode="drop")
-    return lo, hi, jnp.sum(per)
+    per = jnp.sum(idx < n, axis=0, dtype=jnp.int32)
+    ends = jnp.cumsum(per)  # one past each column's last place
+    place = jnp.arange(capacity, dtype=jnp.int32)
+    col = jnp.searchsorted(ends, place, side="right").astype(jnp.int32)
+    listed = col < n  # places past the last pair stay empty
+    col = jnp.minimum(col, n - 1)
+    rank = place - (ends[col] - per[col])
+    hi, seen = jnp.full((capacity,), n, jnp.int32), jnp.zeros((capacity,), jnp.int32)
+    for r in range(k):  # the column's valid slot number ``rank``
+        slot = idx[r, col]
+        valid = slot < n
+        hi = jnp.where(valid & (seen == rank), slot, hi)
+        seen = seen + valid
+    return jnp.where(listed, col, n), jnp.where(listed, hi, n), ends[-1]
 
 
 def _wall_candidates(pos, radius, wall_pos, wall_normal, cfg, margin):
