@@ -158,7 +158,7 @@ def test_the_history_holds_the_springs_of_the_terms_in_use(tmp_path):
     all seven would give, bit for bit. Where a term follows its parameter (the
     default) the springs are held, since a traced parameter turns it on; a term
     switched on later starts its springs at zero; snapshots keep what the run
-    holds."""
+    holds. Without self-gravity there is no field acceleration either."""
     default = _touching_lattice()
     assert default.state.contacts.pairs.roll is not None
     assert default.state.contacts.walls.twist is not None
@@ -191,3 +191,9 @@ def test_the_history_holds_the_springs_of_the_terms_in_use(tmp_path):
     for one in (a, c, default):
         back, _ = jd.load_simulation(jd.save_simulation(tmp_path / "s.h5", one))
         _same(back, one)
+
+    # the field acceleration is held only with self-gravity or point masses
+    assert default.state.field_acc is None
+    attracting = dataclasses.replace(a, system=dataclasses.replace(a.system, gravity=jd.Gravity()))
+    g = attracting.run(10, progress=False)
+    assert g.state.field_acc is not None and float(np.abs(np.asarray(g.state.field_acc)).max()) > 0

@@ -233,7 +233,7 @@ def step(state: State, params: Params, system: System) -> State:
     :func:`impulse_step` (``k`` steps at once) instead.
     """
     system = resolved(system, params)
-    state = with_springs(state, system.model)
+    state = carried(state, system)
     if system.gravity is not None and system.gravity.every > 1:
         raise InputError(
             f"Gravity(every={system.gravity.every}) kicks with the field every "
@@ -280,7 +280,7 @@ def impulse_step(state: State, params: Params, system: System) -> State:
     ``k dt`` at once. With ``every == 1`` this is plain :func:`step`.
     """
     system = resolved(system, params)
-    state = with_springs(state, system.model)
+    state = carried(state, system)
     g = system.gravity
     if g is None or g.every == 1:
         return _step(state, params, system, inline=g is not None)
@@ -312,7 +312,7 @@ def _impulse(state: State, params: Params, system: System, k: int) -> State:
 def initial_history(cfg, dtype, *, rolling: bool = True, twisting: bool = True) -> Contacts:
     """Zero history for the pair and wall lists of ``cfg`` (a NeighborConfig).
 
-    The rolling and twisting springs only where asked for (see :func:`with_springs`).
+    The rolling and twisting springs only where asked for (see :func:`carried`).
     """
     springs = dict(rolling=rolling, twisting=twisting)
     return Contacts(
@@ -321,19 +321,23 @@ def initial_history(cfg, dtype, *, rolling: bool = True, twisting: bool = True) 
     )
 
 
-def with_springs(state: State, model) -> State:
-    """``state`` with zero rolling and twisting springs for the terms ``model`` (resolved) uses.
+def carried(state: State, system: System) -> State:
+    """``state`` holding every array the step of ``system`` (resolved) carries.
 
-    A history holds the springs of every term its model does not switch off:
-    ``ContactModel(rolling=False, twisting=False)`` keeps three history arrays
-    per list entry instead of seven (less memory, and less for the step to read
-    and write; ``benchmarks/README.md``, "History for the terms in use"). A state
-    made under such a model and stepped under one that uses the term (the
-    system replaced) gets the springs here, at zero, as a new contact does. Costs
-    nothing when the history holds them; called at the entry of every program
-    that steps (:func:`step`, :func:`impulse_step`, the driver's scans). Springs
-    are never dropped, so a step returns the structure it was given.
+    A state holds only what its system uses: the rolling and twisting springs
+    of a contact history where the model does not switch the term off
+    (``ContactModel(rolling=False, twisting=False)`` keeps three history arrays
+    per list entry instead of seven), and the field acceleration ``field_acc``
+    where there is self-gravity or point masses. Less memory, and less for the
+    step to read and write (``benchmarks/README.md``, "History for the terms in
+    use"). A state made under one system and stepped under another that uses
+    more (the system replaced) gets the missing arrays here, at zero: a new
+    spring starts as a new contact's does, and a field is evaluated before it
+    is used. Nothing is dropped, so a step returns the structure it was given;
+    costs nothing when the state holds them all. Called at the entry of every
+    program that steps (:func:`step`, :func:`impulse_step`, the driver's scans).
     """
+    model = system.model
 
     def fit(hist: ContactHistory) -> ContactHistory:
         zero = lambda: jnp.zeros_like(hist.slip.x)  # noqa: E731
@@ -345,6 +349,8 @@ def with_springs(state: State, model) -> State:
 
     c = state.contacts
     fitted = Contacts(pairs=fit(c.pairs), walls=fit(c.walls))
-    if jax.tree.structure(fitted) == jax.tree.structure(c):
-        return state
-    return dataclasses.replace(state, contacts=fitted)
+    if jax.tree.structure(fitted) != jax.tree.structure(c):
+        state = dataclasses.replace(state, contacts=fitted)
+    if system.gravity is not None and state.field_acc is None:
+        state = dataclasses.replace(state, field_acc=jnp.zeros_like(state.vel))
+    return state

@@ -20,7 +20,7 @@ from .capacity import grow, resize_state
 from .compiler import jit
 from .faults import describe_nonfinite, first_nonfinite_step
 from .heap import release_freed
-from .integrate import impulse_step, with_springs
+from .integrate import carried, impulse_step
 from .system import resolved
 
 if TYPE_CHECKING:
@@ -63,7 +63,7 @@ def _evolve(state, params, system, n_steps: int, *, every=None, observe=None, se
     k = _every(system)
     every = n_steps if every is None else every
     units = every // k
-    state = with_springs(state, system.model)  # the scan carries one structure
+    state = carried(state, system)  # the scan carries one structure
 
     def unit(s, _):
         return impulse_step(s, params, system), None

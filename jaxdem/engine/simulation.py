@@ -520,7 +520,7 @@ class Simulation(eqx.Module):
         # 2. Build: arrays, bodies, lists (compiled), then the checks that need them.
         state = state_of(arrays)
         del arrays  # its float64 host copies, before the build's peak
-        state = _springs_of(state, model)
+        state = _held(state, model, grav)
         if body_ids is not None:
             state = _with_bodies(state)
         walls = no_walls(material) if walls is None else walls
@@ -668,15 +668,15 @@ _remap_jit = jax.jit(nb.remap_history, static_argnums=4)
 _step_jit = jit(impulse_step)
 
 
-def _springs_of(state: State, model: ContactModel) -> State:
-    """``state`` whose history drops the springs of the terms ``model`` switches off.
+def _held(state: State, model: ContactModel, gravity) -> State:
+    """``state`` without the arrays a system of ``model`` and ``gravity`` never uses.
 
-    ``ContactModel(rolling=False, twisting=False)``: three history arrays per
-    list entry instead of seven. Where a term follows its parameter (``None``)
-    the springs stay: a traced ``mu_r`` turns the term on.
+    The springs of the terms ``model`` switches off (``ContactModel(rolling=False,
+    twisting=False)``: three history arrays per list entry instead of seven;
+    where a term follows its parameter, ``None``, they stay, since a traced
+    ``mu_r`` turns it on), and the field acceleration without self-gravity or
+    point masses (see :func:`jaxdem.engine.integrate.carried`).
     """
-    if model.rolling is not False and model.twisting is not False:
-        return state
 
     def drop(h):
         return h._replace(
@@ -685,7 +685,9 @@ def _springs_of(state: State, model: ContactModel) -> State:
         )
 
     c = state.contacts
-    return dataclasses.replace(state, contacts=type(c)(pairs=drop(c.pairs), walls=drop(c.walls)))
+    contacts = type(c)(pairs=drop(c.pairs), walls=drop(c.walls))
+    field = state.field_acc if gravity is not None else None
+    return dataclasses.replace(state, contacts=contacts, field_acc=field)
 
 
 def _zeros(hist, size: int):

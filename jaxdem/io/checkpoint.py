@@ -122,8 +122,11 @@ def save_simulation(path, sim: Simulation, attrs: dict | None = None) -> Path:
 
 
 def _template(
-    n: int, n_walls: int, system: System, dtype, n_bodies=None, n_points=None, springs=None
+    n: int, n_walls: int, system: System, dtype, n_bodies=None, n_points=None, held=None
 ) -> Simulation:
+    """A simulation of the snapshot's shapes; ``held`` says which optional arrays it has
+    (``rolling``, ``twisting`` springs and ``field_acc``; all by default)."""
+    held = {"rolling": True, "twisting": True, "field_acc": True, **(held or {})}
     state = make_state(np.arange(3 * n).reshape(n, 3), 1.0, masses=1.0, dtype=dtype)
     if n_bodies is not None:
         z3, z1 = jnp.zeros((n_bodies, 3), dtype), jnp.zeros((n_bodies,), dtype)
@@ -140,7 +143,8 @@ def _template(
     state = dataclasses.replace(
         state,
         nbrs=nb.empty(n, cfg, n_walls, dtype),
-        contacts=initial_history(cfg, dtype, **(springs or {})),
+        contacts=initial_history(cfg, dtype, rolling=held["rolling"], twisting=held["twisting"]),
+        field_acc=state.field_acc if held["field_acc"] else None,
     )
     w = n_walls
     ones = np.ones((w,))
@@ -177,10 +181,11 @@ def load_simulation(path) -> tuple[Simulation, dict]:
         np.dtype(meta["dtype"]),
         meta.get("n_bodies"),
         meta.get("n_points"),
-        # the springs the run held (a term that is off has none)
-        springs=dict(
+        # what the run held (a term that is off has no springs; no gravity, no field)
+        held=dict(
             rolling="state/contacts/pairs/roll/x" in arrays,
             twisting="state/contacts/pairs/twist" in arrays,
+            field_acc="state/field_acc" in arrays,
         ),
     )
     out = []
