@@ -253,16 +253,24 @@ def _compact_into(lists, cand, mask, capacity):
 
     ``lists = (idx, count)``: ``idx`` ``(capacity N,)`` holds slot ``k`` of
     column ``p`` at ``k N + p`` and ``count`` ``(N,)`` the candidates kept so
-    far. A cumulative count gives each new candidate its slot (in order);
-    those beyond the capacity are dropped but counted, so the caller sees
-    overflow.
+    far. Row by row in a loop, each kept candidate takes its column's next
+    slot (in order); those beyond the capacity are dropped but counted, so the
+    caller sees overflow. The loop holds no ``(C, N)`` running count, and each
+    row's scatter is in place (a cumulative count over the rows and one scatter
+    of ``C N``: the build's temporaries 162 B per sphere against 130, and half
+    its speed; ``benchmarks/README.md``, "History for the terms in use").
     """
-    idx, count = lists
-    n = count.shape[0]
-    slot = count[None, :] + jnp.cumsum(mask, axis=0, dtype=jnp.int32) - 1
-    flat = jnp.where(mask & (slot < capacity), slot * n + jnp.arange(n)[None, :], capacity * n)
-    idx = idx.at[flat.reshape(-1)].set(cand.reshape(-1).astype(jnp.int32), mode="drop")
-    return idx, count + jnp.sum(mask, axis=0, dtype=jnp.int32)
+    n = lists[1].shape[0]
+    column = jnp.arange(n, dtype=jnp.int32)
+
+    def row(c, lists):
+        idx, count = lists
+        keep = mask[c]
+        flat = jnp.where(keep & (count < capacity), count * n + column, capacity * n)
+        idx = idx.at[flat].set(cand[c].astype(jnp.int32), mode="drop")
+        return idx, count + keep.astype(jnp.int32)
+
+    return jax.lax.fori_loop(0, cand.shape[0], row, lists)
 
 
 def large_tail(radius, most: int = 64) -> int:
