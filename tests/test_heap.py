@@ -27,6 +27,38 @@ def test_trims_only_when_the_arrays_are_large(monkeypatch):
     assert calls == [0, 0]
 
 
+def test_large_blocks_are_mapped_from_the_first_large_system_on(monkeypatch):
+    """The mmap threshold is fixed once, when the arrays are first large, never before."""
+
+    class _Libc:
+        calls = []
+
+        def mallopt(self, param, value):
+            self.calls.append((param, value))
+            return 1
+
+    monkeypatch.setattr(heap, "_libc", lambda: _Libc())
+    monkeypatch.setattr(heap, "_malloc_trim", lambda: None)
+    heap._map_large_blocks.cache_clear()
+    try:
+        heap.release_freed(_Sized(heap.LARGE // 2))
+        assert _Libc.calls == []
+        heap.release_freed(_Sized(heap.LARGE))
+        heap.release_freed(_Sized(2 * heap.LARGE))
+        assert _Libc.calls == [(-3, heap.MMAP_BLOCK)]  # M_MMAP_THRESHOLD, once
+    finally:
+        heap._map_large_blocks.cache_clear()
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="mallopt is glibc's")
+def test_glibc_takes_the_mmap_threshold():
+    heap._map_large_blocks.cache_clear()
+    assert heap._map_large_blocks() is True
+    kept = jnp.arange(1000.0) * 2.0
+    big = np.ones(2**21)  # 16 MB, mapped for itself
+    assert float(big.sum()) == 2**21 and float(kept[-1]) == 1998.0
+
+
 def test_without_the_c_librarys_trim_it_does_nothing(monkeypatch):
     monkeypatch.setattr(heap, "_malloc_trim", lambda: None)
     heap.release_freed(_Sized(10 * heap.LARGE))  # no error, nothing to call

@@ -11,8 +11,17 @@ stays resident. Measured at 10^6 spheres in a periodic box
 700 MB after the trim that follows, so that the next chunk peaked at 1480 MB
 instead of 2020 MB. A trim of a 2 GB heap takes about 60 ms, so it is done
 only when the arrays in play are large (:data:`LARGE`), where a chunk of
-steps takes seconds to minutes. Elsewhere (another C library, another
-system) it does nothing.
+steps takes seconds to minutes.
+
+The first time they are (or are about to be, :func:`expect`), the threshold
+is also fixed at :data:`MMAP_BLOCK`
+(``mallopt(M_MMAP_THRESHOLD)``, which stops it rising): from then on every
+block of 1 MB or more is mapped for itself and handed back when freed, so
+what the process holds follows what is alive. At 10^6 spheres the chunks of
+a run then peak at 918 MB, 918 MB and 918 MB, against 929, 1020 and 1020 MB
+with the trim alone (``benchmarks/README.md``, "History for the terms in
+use"); the price is that such blocks are faulted in afresh when allocated.
+Elsewhere (another C library, another system) both do nothing.
 """
 
 from __future__ import annotations
@@ -23,19 +32,46 @@ import functools
 
 import jax
 
-__all__ = ["release_freed", "LARGE"]
+__all__ = ["release_freed", "expect", "LARGE", "MMAP_BLOCK"]
 
 LARGE = 64 * 2**20
 """Bytes of arrays from which a trim is worth its cost (about 2.3e5 spheres)."""
 
+MMAP_BLOCK = 2**20
+"""Blocks of this many bytes or more are mapped for themselves once a system is large."""
+
+_M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter
+
+
+@functools.cache
+def _libc():
+    name = ctypes.util.find_library("c")
+    try:
+        return ctypes.CDLL(name) if name else None
+    except OSError:
+        return None
+
 
 @functools.cache
 def _malloc_trim():
-    name = ctypes.util.find_library("c")
-    try:
-        return ctypes.CDLL(name).malloc_trim if name else None
-    except (OSError, AttributeError):  # not glibc: nothing to trim
-        return None
+    return getattr(_libc(), "malloc_trim", None)  # not glibc: nothing to trim
+
+
+@functools.cache
+def _map_large_blocks() -> bool:
+    """Fix glibc's mmap threshold at :data:`MMAP_BLOCK`, once; False where there is none."""
+    mallopt = getattr(_libc(), "mallopt", None)
+    return bool(mallopt is not None and mallopt(_M_MMAP_THRESHOLD, MMAP_BLOCK))
+
+
+def expect(nbytes: int) -> None:
+    """Arrays of ``nbytes`` are about to be made: map large blocks from now on if that is large.
+
+    Called where a large system is created, before its first array, so that its
+    creation's blocks do not settle in the heap's arenas either.
+    """
+    if nbytes >= LARGE:
+        _map_large_blocks()
 
 
 def release_freed(tree) -> None:
@@ -46,6 +82,9 @@ def release_freed(tree) -> None:
     before it are worth handing back. Results are never affected.
     """
     size = sum(getattr(leaf, "nbytes", 0) for leaf in jax.tree.leaves(tree))
-    trim = _malloc_trim() if size >= LARGE else None
+    if size < LARGE:
+        return
+    _map_large_blocks()
+    trim = _malloc_trim()
     if trim is not None:
         trim(0)

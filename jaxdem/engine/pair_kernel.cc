@@ -555,13 +555,22 @@ void halves(int64_t n, int64_t groups, int64_t q, int64_t listed, const int32_t*
     if (other_ends != nullptr) from = std::min<int64_t>(from, other_ends[j]);
   }
   from = std::clamp<int64_t>(from, 0, n);
-  // Uninitialised: only the rows zeroed here are ever touched (no six fresh
-  // columns of n zeroed and faulted in on every call).
-  std::unique_ptr<E[]> store(new E[6 * n]);
+  // The second half's six columns hold rows [from, n) only: column k's row i at
+  // k (n - from) + i of a scratch this thread keeps from call to call, grown when
+  // too small and never initialised beyond the rows zeroed here. (A fresh one per
+  // call was mapped and faulted in anew every step once large blocks come from
+  // mmap, jaxdem/engine/heap.py: 6e5 page faults per 200 steps at 10^6 spheres.)
+  const int64_t rows = n - from, need = 6 * rows + from;
+  static thread_local std::unique_ptr<E[]> scratch;
+  static thread_local int64_t held = 0;
+  if (held < need) {
+    scratch.reset(new E[need]);
+    held = need;
+  }
   E* hft[6];
   for (int k = 0; k < 6; ++k) {
-    hft[k] = store.get() + k * n;
-    std::memset(hft[k] + from, 0, sizeof(E) * (n - from));
+    hft[k] = scratch.get() + k * rows;
+    std::memset(hft[k] + from, 0, sizeof(E) * rows);
   }
   std::vector<int32_t> hcount(groups, 0);
   std::vector<E> hworst(groups, E(0));

@@ -30,7 +30,7 @@ from . import checks
 from .capacity import HEADROOM, fit, grow
 from .compiler import jit
 from .forces import accelerations, body_forces, gravity_field, inline_field
-from .heap import release_freed
+from .heap import expect, release_freed
 from .integrate import impulse_step, initial_history
 from .state import Diagnostics, State
 from .system import SWITCHES, Params, System, resolved, switch_value
@@ -518,6 +518,7 @@ class Simulation(eqx.Module):
         )  # fmt: skip
 
         # 2. Build: arrays, bodies, lists (compiled), then the checks that need them.
+        expect(n * _STATE_BYTES)  # a large system: large blocks mapped from here on
         state = state_of(arrays)
         del arrays  # its float64 host copies, before the build's peak
         state = _held(state, model, grav)
@@ -666,6 +667,9 @@ _build_jit = jax.jit(nb.build, static_argnums=3)
 # raised the peak memory of creating 3.4e5 spheres by a third).
 _remap_jit = jax.jit(nb.remap_history, static_argnums=4)
 _step_jit = jit(impulse_step)
+
+
+_STATE_BYTES = 168  # the smallest state of a free sphere in float32 [B] (docs/performance.md)
 
 
 def _held(state: State, model: ContactModel, gravity) -> State:
