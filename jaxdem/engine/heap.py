@@ -17,10 +17,11 @@ The first time they are (or are about to be, :func:`expect`), the threshold
 is also fixed at :data:`MMAP_BLOCK`
 (``mallopt(M_MMAP_THRESHOLD)``, which stops it rising): from then on every
 block of 1 MB or more is mapped for itself and handed back when freed, so
-what the process holds follows what is alive. At 10^6 spheres the chunks of
-a run then peak at 918 MB, 918 MB and 918 MB, against 929, 1020 and 1020 MB
-with the trim alone (``benchmarks/README.md``, "History for the terms in
-use"); the price is that such blocks are faulted in afresh when allocated.
+what the process holds follows what is alive. At 10^6 spheres three chunks
+of a run then peaked at 939, 962 and 942 MB, against 929, 1020 and 1020 MB
+with the trim alone (918 MB each with the threshold set at the process's
+start; ``benchmarks/README.md``, "History for the terms in use"); the price
+is that such blocks are faulted in afresh when allocated.
 Elsewhere (another C library, another system) both do nothing.
 """
 
