@@ -337,18 +337,9 @@ def carried(state: State, system: System) -> State:
     costs nothing when the state holds them all. Called at the entry of every
     program that steps (:func:`step`, :func:`impulse_step`, the driver's scans).
     """
-    model = system.model
-
-    def fit(hist: ContactHistory) -> ContactHistory:
-        zero = lambda: jnp.zeros_like(hist.slip.x)  # noqa: E731
-        if model.rolling and hist.roll is None:
-            hist = hist._replace(roll=type(hist.slip)(zero(), zero(), zero()))
-        if model.twisting and hist.twist is None:
-            hist = hist._replace(twist=zero())
-        return hist
-
+    springs = (bool(system.model.rolling), bool(system.model.twisting))
     c = state.contacts
-    fitted = Contacts(pairs=fit(c.pairs), walls=fit(c.walls))
+    fitted = Contacts(pairs=c.pairs.holding(*springs), walls=c.walls.holding(*springs))
     if jax.tree.structure(fitted) != jax.tree.structure(c):
         state = dataclasses.replace(state, contacts=fitted)
     if system.gravity is not None and state.field_acc is None:

@@ -112,7 +112,7 @@ def _contacts(target, ids, extra, model, groups, particles, hist, **attrs):
     ``ids``, its history, then ``extra``; ``attrs`` beyond the contact model's.
     """
     dtype, n = particles.radius.dtype, particles.radius.shape[0]
-    hist = _springs_of(hist, model)
+    hist = hist.holding(bool(model.rolling), bool(model.twisting))  # as the law
     # a spring the history does not hold is an empty column, which the kernel skips
     empty = jnp.zeros((0,), dtype)
     roll = (empty,) * 3 if hist.roll is None else (hist.roll.x, hist.roll.y, hist.roll.z)
@@ -156,16 +156,6 @@ def _contacts(target, ids, extra, model, groups, particles, hist, **attrs):
         None if hist.twist is None else out[12],
     )
     return V3(*out[0:3]), V3(*out[3:6]), new_hist, out[13], out[14]
-
-
-def _springs_of(hist, model):
-    """``hist`` with zero springs for the terms ``model`` uses and it lacks (as the law)."""
-    zero = lambda: jnp.zeros_like(hist.slip.x)  # noqa: E731
-    if model.rolling and hist.roll is None:
-        hist = hist._replace(roll=type(hist.slip)(zero(), zero(), zero()))
-    if model.twisting and hist.twist is None:
-        hist = hist._replace(twist=zero())
-    return hist
 
 
 def pair_forces(reference, model, cfg, mat, dt, particles, nbrs, hist):

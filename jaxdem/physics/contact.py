@@ -97,6 +97,13 @@ class ContactHistory(NamedTuple):
     roll: V3 | None
     twist: Array | None
 
+    def holding(self, rolling: bool, twisting: bool) -> ContactHistory:
+        """This history with zero springs for the terms asked for that it lacks."""
+        zero = lambda: jnp.zeros_like(self.slip.x)  # noqa: E731
+        roll = V3(zero(), zero(), zero()) if rolling and self.roll is None else self.roll
+        twist = zero() if twisting and self.twist is None else self.twist
+        return ContactHistory(self.slip, roll, twist)
+
     @staticmethod
     def zeros(shape, dtype, *, rolling: bool = True, twisting: bool = True) -> ContactHistory:
         """Zero history of ``shape``; the rolling and twisting springs only if asked for."""
@@ -181,6 +188,7 @@ def contact_law(
         hist: updated :class:`ContactHistory` (zero where not in contact), with the
             springs ``hist`` holds and those the model uses.
     """
+    hist = hist.holding(bool(model.rolling), bool(model.twisting))  # a new spring is 0
     n_hat, x = geom.n_hat, geom.overlap
     touching = x > 0
     u_dot_n = V.dot(geom.u, n_hat)
@@ -233,7 +241,6 @@ def contact_law(
     zero = f_t * 0.0
     br = mat.beta * geom.r_eff
     if model.rolling:
-        roll = zero if roll is None else roll  # a history without the spring: it starts at 0
         v_r = V.project_tangent(geom.w_rel, n_hat) + V.cross(n_hat, u_t) * geom.arm_coef
         roll = V.project_tangent(_carry(roll, n_hat, spin_angle) + v_r * dt, n_hat)
         k_r = mat.k_n * br**2
@@ -242,7 +249,7 @@ def contact_law(
         moment = moment + m_r
     if model.twisting:
         w_tw = V.dot(geom.w_rel, n_hat)
-        twist = (0.0 if twist is None else twist) + w_tw * dt
+        twist = twist + w_tw * dt
         k_q = 2.0 * mat.k_t * br**2
         c_q = 2.0 * c_t * br**2
         trial = k_q * twist + c_q * w_tw
