@@ -256,9 +256,10 @@ def _compact_into(lists, cand, mask, capacity):
     far. Row by row in a loop, each kept candidate takes its column's next
     slot (in order); those beyond the capacity are dropped but counted, so the
     caller sees overflow. The loop holds no ``(C, N)`` running count, and each
-    row's scatter is in place (a cumulative count over the rows and one scatter
-    of ``C N``: the build's temporaries 162 B per sphere against 130, and half
-    its speed; ``benchmarks/README.md``, "History for the terms in use").
+    row's scatter is in place (with a cumulative count over the rows and one
+    scatter of ``C N`` the build held 162 B per sphere of temporaries against
+    130 and took 1.3-1.5x as long; ``benchmarks/README.md``, "History for the
+    terms in use").
     """
     n = lists[1].shape[0]
     column = jnp.arange(n, dtype=jnp.int32)

@@ -88,7 +88,7 @@ class ContactHistory(NamedTuple):
     slip: :class:`V3` tangential spring displacement S [m].
     roll: :class:`V3` accumulated rolling angle theta_r [rad], or ``None`` where
         the rolling term is off (a simulation holds only the springs its model
-        uses: :func:`jaxdem.engine.integrate.fitted_history`).
+        uses: :func:`jaxdem.engine.integrate.carried`).
     twist: accumulated twisting angle phi [rad], or ``None`` where the twisting
         term is off.
     """
