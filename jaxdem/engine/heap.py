@@ -83,9 +83,7 @@ def release_freed(tree) -> None:
     before it are worth handing back. Results are never affected.
     """
     size = sum(getattr(leaf, "nbytes", 0) for leaf in jax.tree.leaves(tree))
-    if size < LARGE:
-        return
-    _map_large_blocks()
-    trim = _malloc_trim()
+    expect(size)
+    trim = _malloc_trim() if size >= LARGE else None
     if trim is not None:
         trim(0)
