@@ -218,7 +218,7 @@ def test_derivatives_are_the_jax_laws():
     def energy(fn, k_n, vel):
         m = Material(k_n, 0.5, mu_s=0.5, mu_r=0.1, mu_t=0.1, e_t=0.8)
         f, t, h, _, _ = fn(model, cfg, m, dt, particles._replace(vel=vel), nbrs, hist)
-        return jnp.sum(f.x**2 + f.y * t.z) + jnp.sum(h.slip.x)
+        return jnp.sum(f[:, 0] ** 2 + f[:, 1] * t[:, 2]) + jnp.sum(h.slip.x)
 
     args = (jnp.float32(1e3), particles.vel)
     g_kernel = jax.grad(lambda *a: energy(forces.pair_forces, *a), argnums=(0, 1))(*args)
@@ -349,7 +349,7 @@ def test_wall_kernel_matches_the_jax_law(dtype, model, groups):
         model, walls, time, dt, particles, nbrs, hist, groups
     )
     assert int(jnp.sum(ref[3])) > 200  # touching sphere-wall pairs
-    assert float(jnp.min(ref[0].stack(axis=1))) < 0  # pushed from every side
+    assert float(jnp.min(ref[0])) < 0  # pushed from every side
     np.testing.assert_array_equal(got[3], ref[3])
     _assert_close(ref, got, TOL[dtype])
 
@@ -363,7 +363,7 @@ def test_wall_derivatives_are_the_jax_laws():
         w = walls.__class__(**{**vars(walls), "material": walls.material.__class__(
             **{**vars(walls.material), "k_n": walls.material.k_n * k_n})})  # fmt: skip
         f, t, h, _, _ = fn(model, w, 0.01, dt, particles._replace(vel=vel), nbrs, hist)
-        return jnp.sum(f.z**2 + f.x * t.y) + jnp.sum(h.slip.y)
+        return jnp.sum(f[:, 2] ** 2 + f[:, 0] * t[:, 1]) + jnp.sum(h.slip.y)
 
     args = (jnp.float32(1.0), particles.vel)
     grads = [jax.grad(lambda *a, fn=fn: energy(fn, *a), argnums=(0, 1))(*args)

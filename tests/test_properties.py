@@ -159,8 +159,7 @@ def test_pair_forces_are_equal_and_opposite_and_moments_balance(
     )  # fmt: skip
     hist = ContactHistory.zeros((1,), jnp.float64)
     force, torque, *_ = _pair(model, _material(mat), 1e-5, particles, hist)
-    force = np.stack([force.x, force.y, force.z], axis=1)
-    torque = np.stack([torque.x, torque.y, torque.z], axis=1)
+    force, torque = np.asarray(force), np.asarray(torque)
     np.testing.assert_array_equal(force[0], -force[1])
     total = np.cross(pos, force).sum(axis=0) + torque.sum(axis=0)
     scale = np.abs(np.cross(pos, force)).max() + np.abs(torque).max() + 1e-300

@@ -301,6 +301,6 @@ def test_a_sphere_behind_a_wall_or_an_empty_entry_feels_nothing():
     hist = ContactHistory.zeros((3,), jnp.float32)
     for fn in (forces._wall_forces_law, forces.wall_forces):
         f, t, h, count, _ = fn(ContactModel(), walls, 0.0, 1e-4, particles, lists, hist)
-        assert float(f.z[0]) == 0.0 and float(f.z[1]) > 0  # only the touching one is pushed
+        assert float(f[0, 2]) == 0.0 and float(f[1, 2]) > 0  # only the touching one is pushed
         assert int(count) == 1
         np.testing.assert_array_equal(h.slip.x[::2], 0.0)

@@ -64,7 +64,7 @@ def _force_parts(state, params, system):
     f_w = wall_forces(
         model, params.walls, state.time, dt, particles, state.nbrs, state.contacts.walls
     )
-    f_p, f_w = f_p[0].stack(axis=1), f_w[0].stack(axis=1)
+    f_p, f_w = f_p[0], f_w[0]
     field = gravity_field(state, params, system) if system.gravity is not None else f_p * 0
     return f_p, f_w, field
 

@@ -190,9 +190,9 @@ def pair_forces_law(
     plus the low parts (minimum image when periodic), and the overlap is
     the float-pair ``gap`` of it and of the radius sum: rounded at the scale of
     the overlap.
-    Returns ``force`` and ``torque`` (:class:`V3`, ``(N,)``), the new pair
-    history (``(P,)``), the number of touching pairs and the largest overlap /
-    smaller radius.
+    Returns ``force`` and ``torque`` ``(N, 3)``, the new pair history
+    (``(P,)``), the number of touching pairs and the largest overlap / smaller
+    radius.
     """
     lo, hi = nbrs.lo, nbrs.hi
     n = particles.radius.shape[0]
@@ -239,7 +239,7 @@ def pair_forces_law(
     total_force = _segment(force, lo, n) - _segment(force, hi, n)
     total_torque = _segment(lever * l_lo + moment, lo, n) + _segment(lever * l_hi - moment, hi, n)
     count, ratio = _tally(overlap > 0, overlap / jnp.minimum(s_lo, s_hi), lo, n, cfg.groups)
-    return total_force, total_torque, hist, count, ratio
+    return total_force.stack(axis=1), total_torque.stack(axis=1), hist, count, ratio
 
 
 def wall_forces(
@@ -252,7 +252,7 @@ def wall_forces(
     hist: ContactHistory,
     groups: int = 1,
 ):
-    """Force and torque (:class:`V3`, ``(N,)``) from the particle-wall list ``(Q,)``.
+    """Force and torque ``(N, 3)`` from the particle-wall list ``(Q,)``.
 
     The wall is a neighbour of infinite mass and radius; the contact point is
     on the wall surface, so the lever arm is the centre's distance to it.
@@ -261,7 +261,7 @@ def wall_forces(
     :func:`pair_forces`), by the JAX law (:func:`_wall_forces_law`) elsewhere.
     """
     if walls.count == 0:
-        zero = particles.pos * 0.0
+        zero = jnp.zeros((particles.radius.shape[0], 3), particles.radius.dtype)
         none = jnp.zeros((groups,) if groups > 1 else (), jnp.int32)
         return zero, zero, hist, none, none.astype(particles.radius.dtype)
     if _kernel.walls_usable(walls, particles):
@@ -307,7 +307,8 @@ def _wall_forces_law(model, walls, time, dt, particles, nbrs, hist, groups=1):
     force, f_t, moment, dist = _fusion.stage((force, f_t, moment, dist))
     torque = V.cross(n_hat, f_t) * dist + moment
     count, ratio = _tally(overlap > 0, overlap / s, wall_p, n, groups)
-    return _segment(force, wall_p, n), _segment(torque, wall_p, n), hist, count, ratio
+    sums = (_segment(v, wall_p, n).stack(axis=1) for v in (force, torque))
+    return *sums, hist, count, ratio
 
 
 def inline_field(system: System) -> bool:
@@ -392,8 +393,7 @@ def contact_forces(state: State, params: Params, system: System, vel, spin, time
             state.contacts.walls,
             system.neighbors.groups,
         )
-    force = (f_p + f_w).stack(axis=1)
-    torque = (t_p + t_w).stack(axis=1)
+    force, torque = f_p + f_w, t_p + t_w
     diag = Diagnostics(
         n_pair_contacts=n_p.astype(jnp.int32),
         n_wall_contacts=n_w.astype(jnp.int32),

@@ -379,6 +379,19 @@ struct Inputs {
   E* out_hist[7];
 };
 
+// Where a range of a list adds its forces and torques: two arrays of (N, 3) rows,
+// as the step holds them (six columns of N, stacked into rows by XLA after the
+// call, were two copies of N rows per step: benchmarks/README.md, "Forces as
+// rows"), holding the rows from ``origin`` on (a half's scratch holds only the
+// rows it touches).
+template <typename E>
+struct Sums {
+  E *force, *torque;
+  int64_t origin;
+  E* f(int64_t i) const { return force + 3 * (i - origin); }
+  E* t(int64_t i) const { return torque + 3 * (i - origin); }
+};
+
 // The larger of two tallies of overlap ratios; a NaN in either wins (forces._tally
 // propagates it).
 template <typename E>
@@ -387,11 +400,11 @@ inline E nan_max(E a, E b) {
 }
 
 // Entries [q_begin, q_end) of the pair list: the law, the history written out,
-// forces and torques added into ``ft`` (six columns of n), the tally into
+// forces and torques added into ``sums``, the tally into
 // ``count`` and ``worst`` (one per group).
 template <typename E, bool kRolling, bool kTwisting, bool kCundall>
 void pairs(const Options& o, const Inputs<E>& in, int64_t q_begin, int64_t q_end,
-           E* const* ft, int32_t* count, E* worst) {
+           const Sums<E>& sums, int32_t* count, E* worst) {
   const int64_t n = in.n, groups = o.groups, block = n / groups;
   const E *pos = in.pos, *pos_lo = in.pos_lo, *vel = in.vel, *spin = in.spin,
           *radius = in.radius, *radius_lo = in.radius_lo, *mass = in.mass, *par = in.par;
@@ -399,8 +412,6 @@ void pairs(const Options& o, const Inputs<E>& in, int64_t q_begin, int64_t q_end
   const E* const* hist = in.hist;
   E* const* out_hist = in.out_hist;
   static thread_local Block<E> b;
-  E* const f[3] = {ft[0], ft[1], ft[2]};
-  E* const t[3] = {ft[3], ft[4], ft[5]};
   for (int64_t q0 = q_begin; q0 < q_end; q0 += kBlock) {
     const int m = static_cast<int>(std::min<int64_t>(kBlock, q_end - q0));
     int listed = 0;  // a block of empty entries (the lists' unused tail) gives zeros
@@ -445,9 +456,10 @@ void pairs(const Options& o, const Inputs<E>& in, int64_t q_begin, int64_t q_end
     E fl[3] = {0, 0, 0}, tl[3] = {0, 0, 0};
     auto flush = [&]() {  // the run's sums into lo's (an empty entry's are dropped)
       if (run < 0 || run >= n) return;
+      E *f = sums.f(run), *t = sums.t(run);
       for (int c = 0; c < 3; ++c) {
-        f[c][run] += fl[c];
-        t[c][run] += tl[c];
+        f[c] += fl[c];
+        t[c] += tl[c];
       }
     };
     for (int j = 0; j < m; ++j) {
@@ -462,9 +474,10 @@ void pairs(const Options& o, const Inputs<E>& in, int64_t q_begin, int64_t q_end
         tl[c] += b.t_lo[c][j];
       }
       if (hi < n) {
+        E *f = sums.f(hi), *t = sums.t(hi);
         for (int c = 0; c < 3; ++c) {
-          f[c][hi] -= b.f[c][j];
-          t[c][hi] += b.t_hi[c][j];
+          f[c] -= b.f[c][j];
+          t[c] += b.t_hi[c][j];
         }
       }
       if (b.touch[j] > 0) {
@@ -515,19 +528,19 @@ template <typename E>
 struct Member {
   Inputs<E> x;
   int64_t p_count;
-  E* ft[6];
+  Sums<E> sums;
   int32_t* count;
   E* worst;
 };
 
 template <typename E>
-using PairsFn = void (*)(const Options&, const Inputs<E>&, int64_t, int64_t, E* const*,
+using PairsFn = void (*)(const Options&, const Inputs<E>&, int64_t, int64_t, const Sums<E>&,
                          int32_t*, E*);
 
 // A range [begin, end) of a member's list evaluated, its sums added into the
-// given results (six columns of forces and torques, counts, worst ratios).
+// given results (forces and torques, counts, worst ratios).
 template <typename E>
-using Range = std::function<void(int64_t, int64_t, E* const*, int32_t*, E*)>;
+using Range = std::function<void(int64_t, int64_t, const Sums<E>&, int32_t*, E*)>;
 
 // A member's list of ``q`` entries, ``listed`` of them before its empty tail,
 // into zeroed results. It is split in two halves at a block boundary once it
@@ -536,13 +549,14 @@ using Range = std::function<void(int64_t, int64_t, E* const*, int32_t*, E*)>;
 // two threads (``pool``) or one; the bits are the same.
 template <typename E>
 void halves(int64_t n, int64_t groups, int64_t q, int64_t listed, const int32_t* ends,
-            const int32_t* other_ends, E* const* ft, int32_t* count, E* worst,
+            const int32_t* other_ends, const Sums<E>& sums, int32_t* count, E* worst,
             const Range<E>& range, ffi::ThreadPool* pool) {
-  for (int k = 0; k < 6; ++k) std::memset(ft[k], 0, sizeof(E) * n);
+  std::memset(sums.force, 0, sizeof(E) * 3 * n);
+  std::memset(sums.torque, 0, sizeof(E) * 3 * n);
   std::fill(count, count + groups, 0);
   std::fill(worst, worst + groups, E(0));
   if (listed < kThreadedPairs) {
-    range(0, q, ft, count, worst);
+    range(0, q, sums, count, worst);
     return;
   }
   const int64_t split = std::min(q, (listed / 2 + kBlock - 1) / kBlock * kBlock);
@@ -555,28 +569,24 @@ void halves(int64_t n, int64_t groups, int64_t q, int64_t listed, const int32_t*
     if (other_ends != nullptr) from = std::min<int64_t>(from, other_ends[j]);
   }
   from = std::clamp<int64_t>(from, 0, n);
-  // The second half's six columns hold rows [from, n) only: column k's row i at
-  // k (n - from) + i of a scratch this thread keeps from call to call, grown when
-  // too small and never initialised beyond the rows zeroed here. (A fresh one per
+  // The second half's forces and torques hold rows [from, n) only, in a scratch
+  // this thread keeps from call to call, grown when too small. (A fresh one per
   // call was mapped and faulted in anew every step once large blocks come from
   // mmap, jaxdem/engine/heap.py: 6e5 page faults per 200 steps at 10^6 spheres.)
-  const int64_t rows = n - from, need = 6 * rows + from;
+  const int64_t rows = n - from, need = 6 * rows;
   static thread_local std::unique_ptr<E[]> scratch;
   static thread_local int64_t held = 0;
   if (held < need) {
     scratch.reset(new E[need]);
     held = need;
   }
-  E* hft[6];
-  for (int k = 0; k < 6; ++k) {
-    hft[k] = scratch.get() + k * rows;
-    std::memset(hft[k] + from, 0, sizeof(E) * rows);
-  }
+  const Sums<E> half{scratch.get(), scratch.get() + 3 * rows, from};
+  std::memset(scratch.get(), 0, sizeof(E) * need);
   std::vector<int32_t> hcount(groups, 0);
   std::vector<E> hworst(groups, E(0));
-  auto first = [&]() { range(0, split, ft, count, worst); };
-  std::function<void()> second = [&range, split, q, &hft, &hcount, &hworst]() {
-    range(split, q, hft, hcount.data(), hworst.data());
+  auto first = [&]() { range(0, split, sums, count, worst); };
+  std::function<void()> second = [&range, split, q, &half, &hcount, &hworst]() {
+    range(split, q, half, hcount.data(), hworst.data());
   };
   if (pool != nullptr) {
     share<std::function<void()>>(*pool, std::function<void()>(first), second);
@@ -584,8 +594,10 @@ void halves(int64_t n, int64_t groups, int64_t q, int64_t listed, const int32_t*
     first();
     second();
   }
-  for (int k = 0; k < 6; ++k) {
-    for (int64_t i = from; i < n; ++i) ft[k][i] += hft[k][i];
+  E *f = sums.f(from), *t = sums.t(from);
+  for (int64_t k = 0; k < 3 * rows; ++k) {
+    f[k] += half.force[k];
+    t[k] += half.torque[k];
   }
   for (int64_t k = 0; k < groups; ++k) {
     count[k] += hcount[k];
@@ -599,10 +611,10 @@ void member(const Options& o, PairsFn<E> run, const Member<E>& m, ffi::ThreadPoo
   int64_t listed = m.p_count;
   while (listed > 0 && m.x.lo_id[listed - 1] >= n && m.x.hi_id[listed - 1] >= n) --listed;
   const Inputs<E> x = m.x;
-  const Range<E> range = [o, run, x](int64_t b, int64_t e, E* const* ft, int32_t* c, E* w) {
-    run(o, x, b, e, ft, c, w);
+  const Range<E> range = [o, run, x](int64_t b, int64_t e, const Sums<E>& s, int32_t* c, E* w) {
+    run(o, x, b, e, s, c, w);
   };
-  halves<E>(n, o.groups, m.p_count, listed, m.x.lo_id, m.x.hi_id, m.ft, m.count, m.worst, range,
+  halves<E>(n, o.groups, m.p_count, listed, m.x.lo_id, m.x.hi_id, m.sums, m.count, m.worst, range,
             pool);
 }
 
@@ -627,7 +639,7 @@ void members_of(ffi::ThreadPool& pool, const std::vector<M>& members, One one) {
 
 // The operands and results every contact list shares, in the layout of both
 // handlers: the particle columns (operands 0-6), the history in (9-15) and out
-// (results 6-12); ``x`` is a member's Inputs or WallMember, ``q`` its list length.
+// (results 2-8); ``x`` is a member's Inputs or WallMember, ``q`` its list length.
 template <typename E, typename X, typename In, typename Out>
 void columns(X& x, In in, Out out, int64_t b, int64_t n, int64_t q) {
   x.n = n;
@@ -642,7 +654,7 @@ void columns(X& x, In in, Out out, int64_t b, int64_t n, int64_t q) {
   for (int k = 0; k < 7; ++k) {
     const bool held = in(9 + k).element_count() > 0;
     x.hist[k] = held ? data<E>(in(9 + k)) + b * q : nullptr;
-    x.out_hist[k] = held ? data<E>(*out(6 + k)) + b * q : nullptr;
+    x.out_hist[k] = held ? data<E>(*out(2 + k)) + b * q : nullptr;
   }
 }
 
@@ -675,9 +687,9 @@ ffi::Error Run(const Options& o, ffi::ThreadPool pool, ffi::RemainingArgs args,
     x.hi_id = data<int32_t>(in(8)) + b * p_count;
     x.par = data<E>(in(16)) + b * 9;
     m.p_count = p_count;
-    for (int k = 0; k < 6; ++k) m.ft[k] = data<E>(*out(k)) + b * n;
-    m.count = data<int32_t>(*out(13)) + b * groups;
-    m.worst = data<E>(*out(14)) + b * groups;
+    m.sums = {data<E>(*out(0)) + b * 3 * n, data<E>(*out(1)) + b * 3 * n, 0};
+    m.count = data<int32_t>(*out(9)) + b * groups;
+    m.worst = data<E>(*out(10)) + b * groups;
   }
   members_of(pool, members, [o, run](const Member<E>& m, ffi::ThreadPool* p) {
     member<E>(o, run, m, p);
@@ -752,7 +764,7 @@ struct WallMember {
   const E* hist[7];
   const E *wall_pos, *wall_vel, *normal, *material;
   E dt;
-  E* ft[6];
+  Sums<E> sums;
   E* out_hist[7];
   int32_t* count;
   E* worst;
@@ -760,7 +772,7 @@ struct WallMember {
 
 template <typename E, bool kRolling, bool kTwisting, bool kCundall>
 void walls(const Options& o, const WallMember<E>& x, int64_t q_begin, int64_t q_end,
-           E* const* ft, int32_t* count, E* worst) {
+           const Sums<E>& sums, int32_t* count, E* worst) {
   const int64_t n = x.n, groups = o.groups, block = n / groups;
   // per wall: its material and the factors of its dashpots (material.damping_factor)
   std::vector<E> table(8 * x.w);
@@ -810,9 +822,10 @@ void walls(const Options& o, const WallMember<E>& x, int64_t q_begin, int64_t q_
     for (int j = 0; j < m; ++j) {
       const int64_t id = x.wall_p[q0 + j];
       if (id < 0 || id >= n) continue;  // segment sums drop out-of-range entries
+      E *f = sums.f(id), *t = sums.t(id);
       for (int c = 0; c < 3; ++c) {
-        ft[c][id] += b.f[c][j];
-        ft[3 + c][id] += b.t[c][j];
+        f[c] += b.f[c][j];
+        t[c] += b.t[c][j];
       }
       if (b.touch[j] > 0) {
         const int64_t g = groups == 1 ? 0 : id / block;
@@ -824,8 +837,8 @@ void walls(const Options& o, const WallMember<E>& x, int64_t q_begin, int64_t q_
 }
 
 template <typename E>
-using WallsFn = void (*)(const Options&, const WallMember<E>&, int64_t, int64_t, E* const*,
-                         int32_t*, E*);
+using WallsFn = void (*)(const Options&, const WallMember<E>&, int64_t, int64_t,
+                         const Sums<E>&, int32_t*, E*);
 
 // A member's wall list, in halves as a pair list (``halves``).
 template <typename E>
@@ -833,10 +846,10 @@ void wall_member(const Options& o, WallsFn<E> run, const WallMember<E>& x,
                  ffi::ThreadPool* pool) {
   int64_t listed = x.q;
   while (listed > 0 && x.wall_p[listed - 1] >= x.n) --listed;
-  const Range<E> range = [o, run, x](int64_t b, int64_t e, E* const* ft, int32_t* c, E* w) {
-    run(o, x, b, e, ft, c, w);
+  const Range<E> range = [o, run, x](int64_t b, int64_t e, const Sums<E>& s, int32_t* c, E* w) {
+    run(o, x, b, e, s, c, w);
   };
-  halves<E>(x.n, o.groups, x.q, listed, x.wall_p, nullptr, x.ft, x.count, x.worst, range, pool);
+  halves<E>(x.n, o.groups, x.q, listed, x.wall_p, nullptr, x.sums, x.count, x.worst, range, pool);
 }
 
 template <typename E>
@@ -870,9 +883,9 @@ ffi::Error RunWalls(const Options& o, ffi::ThreadPool pool, ffi::RemainingArgs a
     x.normal = data<E>(in(18)) + b * 3 * w;
     x.material = data<E>(in(19)) + b * 8 * w;
     x.dt = data<E>(in(20))[b];
-    for (int k = 0; k < 6; ++k) x.ft[k] = data<E>(*out(k)) + b * n;
-    x.count = data<int32_t>(*out(13)) + b * groups;
-    x.worst = data<E>(*out(14)) + b * groups;
+    x.sums = {data<E>(*out(0)) + b * 3 * n, data<E>(*out(1)) + b * 3 * n, 0};
+    x.count = data<int32_t>(*out(9)) + b * groups;
+    x.worst = data<E>(*out(10)) + b * groups;
   }
   members_of(pool, members, [o, run](const WallMember<E>& x, ffi::ThreadPool* p) {
     wall_member<E>(o, run, x, p);
@@ -900,8 +913,8 @@ ffi::Error WallForces(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::Remain
                       int32_t friction,
                       int32_t onset, bool rolling, bool twisting, bool clip_attractive,
                       int64_t groups) {
-  if (args.size() != 21 || rets.size() != 15) {
-    return ffi::Error::InvalidArgument("jaxdem wall kernel: expected 21 operands and 15 results");
+  if (args.size() != 21 || rets.size() != 11) {
+    return ffi::Error::InvalidArgument("jaxdem wall kernel: expected 21 operands and 11 results");
   }
   Options o{friction, onset, rolling, twisting, clip_attractive, groups, false, {0, 0, 0}};
   return by_dtype(args, "jaxdem wall kernel", [&](auto e) {
@@ -913,8 +926,8 @@ ffi::Error PairForces(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::Remain
                       int32_t friction,
                       int32_t onset, bool rolling, bool twisting, bool clip_attractive,
                       int64_t groups, bool periodic, double box_x, double box_y, double box_z) {
-  if (args.size() != 17 || rets.size() != 15) {
-    return ffi::Error::InvalidArgument("jaxdem pair kernel: expected 17 operands and 15 results");
+  if (args.size() != 17 || rets.size() != 11) {
+    return ffi::Error::InvalidArgument("jaxdem pair kernel: expected 17 operands and 11 results");
   }
   Options o{friction, onset, rolling, twisting, clip_attractive, groups, periodic,
             {box_x, box_y, box_z}};

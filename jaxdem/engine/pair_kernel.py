@@ -104,8 +104,8 @@ def _call(model, cfg, mat, dt, particles, lo, hi, hist):
 
 
 def _contacts(target, ids, extra, model, groups, particles, hist, **attrs):
-    """The kernel ``target`` on a list: per-particle force and torque, the new history
-    of the list's ``hist``, the touching count and largest overlap ratio.
+    """The kernel ``target`` on a list: per-particle force and torque ``(N, 3)``, the new
+    history of the list's ``hist``, the touching count and largest overlap ratio.
 
     Its operands: the particle columns (positions, velocities and spins as
     ``(N, 3)`` rows, as the state holds them), the list's two index columns
@@ -131,12 +131,12 @@ def _contacts(target, ids, extra, model, groups, particles, hist, **attrs):
     )  # fmt: skip
     tally = (groups,) if groups > 1 else ()
     shapes = (
-        [jax.ShapeDtypeStruct((n,), dtype)] * 6
+        [jax.ShapeDtypeStruct((n, 3), dtype)] * 2
         + [jax.ShapeDtypeStruct(c.shape, dtype) for c in columns]
         + [jax.ShapeDtypeStruct(tally, jnp.int32), jax.ShapeDtypeStruct(tally, dtype)]
     )
     # The history is updated in place (each entry is read before it is written).
-    in_place = {9 + k: 6 + k for k in range(7)}
+    in_place = {9 + k: 2 + k for k in range(7)}
     out = jax.ffi.ffi_call(
         target, shapes, vmap_method="broadcast_all", input_output_aliases=in_place
     )(
@@ -151,11 +151,11 @@ def _contacts(target, ids, extra, model, groups, particles, hist, **attrs):
     )
     V3 = type(particles.pos)
     new_hist = type(hist)(
-        V3(*out[6:9]),
-        None if hist.roll is None else V3(*out[9:12]),
-        None if hist.twist is None else out[12],
+        V3(*out[2:5]),
+        None if hist.roll is None else V3(*out[5:8]),
+        None if hist.twist is None else out[8],
     )
-    return V3(*out[0:3]), V3(*out[3:6]), new_hist, out[13], out[14]
+    return out[0], out[1], new_hist, out[9], out[10]
 
 
 def pair_forces(reference, model, cfg, mat, dt, particles, nbrs, hist):
