@@ -55,13 +55,19 @@ class _Lists(NamedTuple):  # what the pair forces read of a NeighborList
     hi: jax.Array
 
 
-def _case(dtype, n=3000, box=0.1, seed=0):
-    """Jittered spheres in contact, their pair list (lo-major, as built) and a history."""
+def _case(dtype, n=3000, box=0.1, seed=0, shuffled=False):
+    """Jittered spheres in contact, their pair list (lo-major, as built) and a history.
+
+    ``shuffled``: the particles in random order, not the lattice's (a list whose
+    pairs join any two parts of it)."""
     rng = np.random.default_rng(seed)
     side = int(round(n ** (1 / 3))) + 1
     grid = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)[:n]
     radius = rng.uniform(0.95, 1.05, n) * box / side / 2
     pos = (grid + 0.5) * (box / side) + rng.normal(0, 0.04 * box / side, (n, 3))
+    if shuffled:
+        perm = rng.permutation(n)
+        pos, radius = pos[perm], radius[perm]
     d = pos[:, None] - pos[None]
     d -= box * np.round(d / box)  # periodic neighbours too, for the periodic case
     dist = np.linalg.norm(d, axis=-1)
@@ -112,15 +118,15 @@ def _assert_close(ref, got, tol):
 @pytest.mark.parametrize(
     "model", MODELS, ids=lambda m: f"{m.friction}-{m.rolling}-{m.twisting}-{m.onset}"
 )
-@pytest.mark.parametrize("layout", ["plain", "periodic", "groups"])
+@pytest.mark.parametrize("layout", ["plain", "periodic", "groups", "shuffled"])
 def test_kernel_matches_the_jax_law(dtype, model, layout):
+    """The kernel against the law; ``shuffled`` (particles out of spatial order):
+    most of the first half's sums go to rows of the second half's."""
     dtype = str(jnp.dtype(dtype))
-    particles, nbrs, hist, mat, dt = _case(dtype)
+    particles, nbrs, hist, mat, dt = _case(dtype, shuffled=layout == "shuffled")
     n, p = particles.radius.shape[0], nbrs.lo.shape[0]
-    cfg = _config(
-        p,
-        **{"plain": {}, "periodic": {"periodic_box": (0.1,) * 3}, "groups": {"groups": 3}}[layout],
-    )
+    extra = {"periodic": {"periodic_box": (0.1,) * 3}, "groups": {"groups": 3}}
+    cfg = _config(p, **extra.get(layout, {}))
     ref = forces.pair_forces_law(model, cfg, mat, dt, particles, nbrs, hist)
     got = jax.jit(lambda *a: pair_kernel._call(model, cfg, *a))(
         mat, dt, particles, nbrs.lo, nbrs.hi, hist
@@ -301,9 +307,10 @@ class _WallLists(NamedTuple):  # what the wall forces read of a NeighborList
     wall_w: jax.Array
 
 
-def _wall_case(dtype, n=3000, box=0.1, reach=0.002):
+def _wall_case(dtype, n=3000, box=0.1, reach=0.002, wall_major=False):
     """The spheres of :func:`_case` in a closed box that oscillates up and down, every
-    sphere listed with every wall it is near (some through it), empty entries last."""
+    sphere listed with every wall it is near (some through it), empty entries last;
+    particle by particle, or wall by wall (``wall_major``)."""
     particles, _, _, mat, dt = _case(dtype, n=n, box=box)
     pos = np.asarray(particles.pos.stack(axis=1), np.float64)
     r = np.asarray(particles.radius, np.float64)
@@ -316,7 +323,8 @@ def _wall_case(dtype, n=3000, box=0.1, reach=0.002):
     dist = (pos @ np.asarray(walls.normal, np.float64).T) - np.sum(
         np.asarray(walls.point) * np.asarray(walls.normal), axis=1
     )
-    p, w = np.nonzero(dist < r[:, None] + reach)
+    near = dist < r[:, None] + reach
+    w, p = np.nonzero(near.T) if wall_major else np.nonzero(near)[::-1]
     pad = 70
     wall_p = np.concatenate([p, np.full(pad, n)]).astype(np.int32)
     wall_w = np.concatenate([w, np.zeros(pad)]).astype(np.int32)
@@ -336,10 +344,13 @@ def _wall_case(dtype, n=3000, box=0.1, reach=0.002):
     "model", MODELS, ids=lambda m: f"{m.friction}-{m.rolling}-{m.twisting}-{m.onset}"
 )
 @pytest.mark.parametrize("groups", [1, 3])
-def test_wall_kernel_matches_the_jax_law(dtype, model, groups):
+@pytest.mark.parametrize("order", ["particles", "walls"])
+def test_wall_kernel_matches_the_jax_law(dtype, model, groups, order):
+    """The kernel against the law; a list wall by wall: most of the first half's
+    sums go to rows of the second half's."""
     dtype = str(jnp.dtype(dtype))
     # listed far from the walls too: enough entries for the kernel's two halves
-    walls, particles, nbrs, hist, dt = _wall_case(dtype, reach=0.02)
+    walls, particles, nbrs, hist, dt = _wall_case(dtype, reach=0.02, wall_major=order == "walls")
     assert int(jnp.sum(nbrs.wall_p < particles.radius.shape[0])) > 4096
     time = jnp.asarray(0.013, dtype)
     assert pair_kernel.walls_usable(walls, particles)

@@ -379,17 +379,34 @@ struct Inputs {
   E* out_hist[7];
 };
 
+// One contribution a half of a list defers: a row and what it adds to it.
+template <typename E>
+struct Spilled {
+  int64_t row;
+  E f[3], t[3];
+};
+
 // Where a range of a list adds its forces and torques: two arrays of (N, 3) rows,
 // as the step holds them (six columns of N, stacked into rows by XLA after the
 // call, were two copies of N rows per step: benchmarks/README.md, "Forces as
-// rows"), holding the rows from ``origin`` on (a half's scratch holds only the
-// rows it touches).
+// rows"). The rows from ``limit`` on belong to the other half of a list split in
+// two (``halves``): what this range adds to them goes, in order, to ``spill``.
 template <typename E>
 struct Sums {
   E *force, *torque;
-  int64_t origin;
-  E* f(int64_t i) const { return force + 3 * (i - origin); }
-  E* t(int64_t i) const { return torque + 3 * (i - origin); }
+  int64_t limit = std::numeric_limits<int64_t>::max();
+  std::vector<Spilled<E>>* spill = nullptr;
+  void add(int64_t i, const E (&f)[3], const E (&t)[3]) const {
+    if (i >= limit) {
+      spill->push_back({i, {f[0], f[1], f[2]}, {t[0], t[1], t[2]}});
+      return;
+    }
+    E *fi = force + 3 * i, *ti = torque + 3 * i;
+    for (int c = 0; c < 3; ++c) {
+      fi[c] += f[c];
+      ti[c] += t[c];
+    }
+  }
 };
 
 // The larger of two tallies of overlap ratios; a NaN in either wins (forces._tally
@@ -455,12 +472,7 @@ void pairs(const Options& o, const Inputs<E>& in, int64_t q_begin, int64_t q_end
     int64_t run = -1;
     E fl[3] = {0, 0, 0}, tl[3] = {0, 0, 0};
     auto flush = [&]() {  // the run's sums into lo's (an empty entry's are dropped)
-      if (run < 0 || run >= n) return;
-      E *f = sums.f(run), *t = sums.t(run);
-      for (int c = 0; c < 3; ++c) {
-        f[c] += fl[c];
-        t[c] += tl[c];
-      }
+      if (run >= 0 && run < n) sums.add(run, fl, tl);
     };
     for (int j = 0; j < m; ++j) {
       const int64_t lo = lo_id[q0 + j], hi = hi_id[q0 + j];
@@ -473,13 +485,8 @@ void pairs(const Options& o, const Inputs<E>& in, int64_t q_begin, int64_t q_end
         fl[c] += b.f[c][j];
         tl[c] += b.t_lo[c][j];
       }
-      if (hi < n) {
-        E *f = sums.f(hi), *t = sums.t(hi);
-        for (int c = 0; c < 3; ++c) {
-          f[c] -= b.f[c][j];
-          t[c] += b.t_hi[c][j];
-        }
-      }
+      if (hi < n) sums.add(hi, {-b.f[0][j], -b.f[1][j], -b.f[2][j]},
+                           {b.t_hi[0][j], b.t_hi[1][j], b.t_hi[2][j]});
       if (b.touch[j] > 0) {
         const int64_t k = groups == 1 ? 0 : std::min(lo, n - 1) / block;
         count[k] += 1;
@@ -544,9 +551,17 @@ using Range = std::function<void(int64_t, int64_t, const Sums<E>&, int32_t*, E*)
 
 // A member's list of ``q`` entries, ``listed`` of them before its empty tail,
 // into zeroed results. It is split in two halves at a block boundary once it
-// holds kThreadedPairs listed entries: the first half is summed into the
-// results, the second into ``half``, added in a fixed order. The halves run on
-// two threads (``pool``) or one; the bits are the same.
+// holds kThreadedPairs listed entries. The second half touches the rows from
+// ``from`` on (the smallest of its entries' ends: the lists run particle by
+// particle, so about the second half of the particles) and adds into them
+// directly; the first half adds into the rows before ``from`` and defers what
+// it adds to the later ones (the pairs across the split and, in a periodic box,
+// across the boundary: a few percent of its entries for particles in
+// spatial order, at most all of them otherwise), added after both halves in
+// list order. The halves run on two threads (``pool``) or one; the bits are the
+// same. (A scratch of the second half's rows, zeroed and added every call, was
+// 12 B per sphere and 4% of the step at 10^6 spheres: benchmarks/README.md,
+// "Forces as rows".)
 template <typename E>
 void halves(int64_t n, int64_t groups, int64_t q, int64_t listed, const int32_t* ends,
             const int32_t* other_ends, const Sums<E>& sums, int32_t* count, E* worst,
@@ -560,33 +575,21 @@ void halves(int64_t n, int64_t groups, int64_t q, int64_t listed, const int32_t*
     return;
   }
   const int64_t split = std::min(q, (listed / 2 + kBlock - 1) / kBlock * kBlock);
-  // The second half touches the particles from ``from`` on (the smallest
-  // index among its entries' ends; the lists run particle by particle, so about
-  // the second half of the particles): only their rows are zeroed and added.
   int64_t from = n;
   for (int64_t j = split; j < q; ++j) {
     from = std::min<int64_t>(from, ends[j]);
     if (other_ends != nullptr) from = std::min<int64_t>(from, other_ends[j]);
   }
   from = std::clamp<int64_t>(from, 0, n);
-  // The second half's forces and torques hold rows [from, n) only, in a scratch
-  // this thread keeps from call to call, grown when too small. (A fresh one per
-  // call was mapped and faulted in anew every step once large blocks come from
-  // mmap, jaxdem/engine/heap.py: 6e5 page faults per 200 steps at 10^6 spheres.)
-  const int64_t rows = n - from, need = 6 * rows;
-  static thread_local std::unique_ptr<E[]> scratch;
-  static thread_local int64_t held = 0;
-  if (held < need) {
-    scratch.reset(new E[need]);
-    held = need;
-  }
-  const Sums<E> half{scratch.get(), scratch.get() + 3 * rows, from};
-  std::memset(scratch.get(), 0, sizeof(E) * need);
+  // kept from call to call by the calling thread (its capacity reused)
+  static thread_local std::vector<Spilled<E>> spill;
+  spill.clear();
+  const Sums<E> mine{sums.force, sums.torque, from, &spill};
   std::vector<int32_t> hcount(groups, 0);
   std::vector<E> hworst(groups, E(0));
-  auto first = [&]() { range(0, split, sums, count, worst); };
-  std::function<void()> second = [&range, split, q, &half, &hcount, &hworst]() {
-    range(split, q, half, hcount.data(), hworst.data());
+  auto first = [&]() { range(0, split, mine, count, worst); };
+  std::function<void()> second = [&range, split, q, &sums, &hcount, &hworst]() {
+    range(split, q, sums, hcount.data(), hworst.data());
   };
   if (pool != nullptr) {
     share<std::function<void()>>(*pool, std::function<void()>(first), second);
@@ -594,11 +597,8 @@ void halves(int64_t n, int64_t groups, int64_t q, int64_t listed, const int32_t*
     first();
     second();
   }
-  E *f = sums.f(from), *t = sums.t(from);
-  for (int64_t k = 0; k < 3 * rows; ++k) {
-    f[k] += half.force[k];
-    t[k] += half.torque[k];
-  }
+  const Sums<E> all{sums.force, sums.torque};
+  for (const Spilled<E>& s : spill) all.add(s.row, s.f, s.t);
   for (int64_t k = 0; k < groups; ++k) {
     count[k] += hcount[k];
     worst[k] = nan_max(worst[k], hworst[k]);
@@ -687,7 +687,7 @@ ffi::Error Run(const Options& o, ffi::ThreadPool pool, ffi::RemainingArgs args,
     x.hi_id = data<int32_t>(in(8)) + b * p_count;
     x.par = data<E>(in(16)) + b * 9;
     m.p_count = p_count;
-    m.sums = {data<E>(*out(0)) + b * 3 * n, data<E>(*out(1)) + b * 3 * n, 0};
+    m.sums = {data<E>(*out(0)) + b * 3 * n, data<E>(*out(1)) + b * 3 * n};
     m.count = data<int32_t>(*out(9)) + b * groups;
     m.worst = data<E>(*out(10)) + b * groups;
   }
@@ -822,11 +822,7 @@ void walls(const Options& o, const WallMember<E>& x, int64_t q_begin, int64_t q_
     for (int j = 0; j < m; ++j) {
       const int64_t id = x.wall_p[q0 + j];
       if (id < 0 || id >= n) continue;  // segment sums drop out-of-range entries
-      E *f = sums.f(id), *t = sums.t(id);
-      for (int c = 0; c < 3; ++c) {
-        f[c] += b.f[c][j];
-        t[c] += b.t[c][j];
-      }
+      sums.add(id, {b.f[0][j], b.f[1][j], b.f[2][j]}, {b.t[0][j], b.t[1][j], b.t[2][j]});
       if (b.touch[j] > 0) {
         const int64_t g = groups == 1 ? 0 : id / block;
         count[g] += 1;
@@ -883,7 +879,7 @@ ffi::Error RunWalls(const Options& o, ffi::ThreadPool pool, ffi::RemainingArgs a
     x.normal = data<E>(in(18)) + b * 3 * w;
     x.material = data<E>(in(19)) + b * 8 * w;
     x.dt = data<E>(in(20))[b];
-    x.sums = {data<E>(*out(0)) + b * 3 * n, data<E>(*out(1)) + b * 3 * n, 0};
+    x.sums = {data<E>(*out(0)) + b * 3 * n, data<E>(*out(1)) + b * 3 * n};
     x.count = data<int32_t>(*out(9)) + b * groups;
     x.worst = data<E>(*out(10)) + b * groups;
   }
