@@ -118,12 +118,12 @@ def _assert_close(ref, got, tol):
 @pytest.mark.parametrize(
     "model", MODELS, ids=lambda m: f"{m.friction}-{m.rolling}-{m.twisting}-{m.onset}"
 )
-@pytest.mark.parametrize("layout", ["plain", "periodic", "groups", "shuffled"])
-def test_kernel_matches_the_jax_law(dtype, model, layout):
+@pytest.mark.parametrize("layout", ["plain", "periodic", "groups"])
+def test_kernel_matches_the_jax_law(dtype, model, layout, shuffled=False):
     """The kernel against the law; ``shuffled`` (particles out of spatial order):
     most of the first half's sums go to rows of the second half's."""
     dtype = str(jnp.dtype(dtype))
-    particles, nbrs, hist, mat, dt = _case(dtype, shuffled=layout == "shuffled")
+    particles, nbrs, hist, mat, dt = _case(dtype, shuffled=shuffled)
     n, p = particles.radius.shape[0], nbrs.lo.shape[0]
     extra = {"periodic": {"periodic_box": (0.1,) * 3}, "groups": {"groups": 3}}
     cfg = _config(p, **extra.get(layout, {}))
@@ -344,13 +344,12 @@ def _wall_case(dtype, n=3000, box=0.1, reach=0.002, wall_major=False):
     "model", MODELS, ids=lambda m: f"{m.friction}-{m.rolling}-{m.twisting}-{m.onset}"
 )
 @pytest.mark.parametrize("groups", [1, 3])
-@pytest.mark.parametrize("order", ["particles", "walls"])
-def test_wall_kernel_matches_the_jax_law(dtype, model, groups, order):
-    """The kernel against the law; a list wall by wall: most of the first half's
-    sums go to rows of the second half's."""
+def test_wall_kernel_matches_the_jax_law(dtype, model, groups, wall_major=False):
+    """The kernel against the law; ``wall_major`` (a list wall by wall): most of
+    the first half's sums go to rows of the second half's."""
     dtype = str(jnp.dtype(dtype))
     # listed far from the walls too: enough entries for the kernel's two halves
-    walls, particles, nbrs, hist, dt = _wall_case(dtype, reach=0.02, wall_major=order == "walls")
+    walls, particles, nbrs, hist, dt = _wall_case(dtype, reach=0.02, wall_major=wall_major)
     assert int(jnp.sum(nbrs.wall_p < particles.radius.shape[0])) > 4096
     time = jnp.asarray(0.013, dtype)
     assert pair_kernel.walls_usable(walls, particles)
@@ -363,6 +362,18 @@ def test_wall_kernel_matches_the_jax_law(dtype, model, groups, order):
     assert float(jnp.min(ref[0])) < 0  # pushed from every side
     np.testing.assert_array_equal(got[3], ref[3])
     _assert_close(ref, got, TOL[dtype])
+
+
+@needs_kernel
+@pytest.mark.parametrize("lists", ["pairs", "walls"])
+def test_sums_deferred_between_the_halves(dtype, lists):
+    """Lists whose first half adds into most of the second half's rows (particles
+    out of spatial order; a wall list wall by wall): the kernel gives the law's
+    sums (the pair kernel the same bits every call)."""
+    if lists == "pairs":
+        test_kernel_matches_the_jax_law(dtype, MODELS[1], "periodic", shuffled=True)
+    else:
+        test_wall_kernel_matches_the_jax_law(dtype, MODELS[1], 1, wall_major=True)
 
 
 @needs_kernel

@@ -23,6 +23,7 @@ or of the centre distance: float32 resolves overlaps of 1e-10 m between
 from __future__ import annotations
 
 import functools
+import operator
 from typing import NamedTuple
 
 import jax
@@ -373,8 +374,23 @@ def accelerations(state: State, params: Params, system: System, vel, spin, time,
     return acc, torque / state.inertia[:, None], contacts, diag
 
 
-def contact_forces(state: State, params: Params, system: System, vel, spin, time):
-    """Contact + wall force and torque ``(N, 3)`` on every particle (torque about its centre)."""
+def _sum_rows(terms):
+    """The sum of ``(N, 3)`` arrays, added as columns and stacked back.
+
+    XLA:CPU (jaxlib 0.10) runs a fusion that only adds ``(N, 3)`` operands as
+    a scalar loop, 1.2 ns an element: 70 us for each of the force and torque
+    sums of the 6400-sphere box of cubes, against 10 us for both as columns
+    (benchmarks/README.md, "Forces as rows"). A sum fused into a consumer
+    that divides or multiplies (the spheres' ``force / mass``) is not such a
+    fusion and is better left to XLA (:func:`contact_forces`)."""
+    if len(terms) == 1:
+        return terms[0]
+    return functools.reduce(operator.add, [V3.from_array(a, axis=1) for a in terms]).stack(axis=1)
+
+
+def _contact_terms(state: State, params: Params, system: System, vel, spin, time):
+    """The pair kernel's force and torque rows ``(N, 3)``, and the wall kernel's
+    where there are walls, as two lists; the new contact history; the diagnostics."""
     particles = Particles.of(state, vel, spin)
     dt, model = params.dt, system.model
     with jax.named_scope("contacts"):
@@ -393,20 +409,28 @@ def contact_forces(state: State, params: Params, system: System, vel, spin, time
             state.contacts.walls,
             system.neighbors.groups,
         )
-    force, torque = f_p + f_w, t_p + t_w
+    walls = params.walls.count > 0
     diag = Diagnostics(
         n_pair_contacts=n_p.astype(jnp.int32),
         n_wall_contacts=n_w.astype(jnp.int32),
         max_overlap=jnp.maximum(state.diagnostics.max_overlap, jnp.maximum(ov_p, ov_w)),
     )
-    return force, torque, Contacts(pairs=h_p, walls=h_w), diag
+    terms = ([f_p, f_w], [t_p, t_w]) if walls else ([f_p], [t_p])
+    return *terms, Contacts(pairs=h_p, walls=h_w), diag
+
+
+def contact_forces(state: State, params: Params, system: System, vel, spin, time):
+    """Contact + wall force and torque ``(N, 3)`` on every particle (torque about its centre)."""
+    forces, torques, contacts, diag = _contact_terms(state, params, system, vel, spin, time)
+    return sum(forces[1:], forces[0]), sum(torques[1:], torques[0]), contacts, diag
 
 
 def body_forces(state: State, params: Params, system: System, vel, spin, time, arm, field=None):
     """Net force (gravity, and ``field`` if given, included) and torque about every COM."""
-    force, torque, contacts, diag = contact_forces(state, params, system, vel, spin, time)
+    forces, torques, contacts, diag = _contact_terms(state, params, system, vel, spin, time)
     external = external_acceleration(state, params, system)
-    force = force + state.mass[:, None] * (external if field is None else external + field)
+    forces.append(state.mass[:, None] * (external if field is None else external + field))
+    force, torque = _sum_rows(forces), _sum_rows(torques)
     with jax.named_scope("body_sums"):
         f, t = body_sums(force, torque, arm, state.body, state.bodies.count)
     return f, t, contacts, diag

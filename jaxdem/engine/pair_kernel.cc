@@ -566,11 +566,16 @@ template <typename E>
 void halves(int64_t n, int64_t groups, int64_t q, int64_t listed, const int32_t* ends,
             const int32_t* other_ends, const Sums<E>& sums, int32_t* count, E* worst,
             const Range<E>& range, ffi::ThreadPool* pool) {
-  std::memset(sums.force, 0, sizeof(E) * 3 * n);
-  std::memset(sums.torque, 0, sizeof(E) * 3 * n);
+  // rows [a, b) zeroed by the thread that adds into them (a row another core
+  // zeroed is fetched from that core's cache first), each half its own
+  auto zero = [&sums](int64_t a, int64_t b) {
+    std::memset(sums.force + 3 * a, 0, sizeof(E) * 3 * (b - a));
+    std::memset(sums.torque + 3 * a, 0, sizeof(E) * 3 * (b - a));
+  };
   std::fill(count, count + groups, 0);
   std::fill(worst, worst + groups, E(0));
   if (listed < kThreadedPairs) {
+    zero(0, n);
     range(0, q, sums, count, worst);
     return;
   }
@@ -587,8 +592,12 @@ void halves(int64_t n, int64_t groups, int64_t q, int64_t listed, const int32_t*
   const Sums<E> mine{sums.force, sums.torque, from, &spill};
   std::vector<int32_t> hcount(groups, 0);
   std::vector<E> hworst(groups, E(0));
-  auto first = [&]() { range(0, split, mine, count, worst); };
-  std::function<void()> second = [&range, split, q, &sums, &hcount, &hworst]() {
+  auto first = [&]() {
+    zero(0, from);
+    range(0, split, mine, count, worst);
+  };
+  std::function<void()> second = [&range, &zero, split, q, n, from, &sums, &hcount, &hworst]() {
+    zero(from, n);
     range(split, q, sums, hcount.data(), hworst.data());
   };
   if (pool != nullptr) {
