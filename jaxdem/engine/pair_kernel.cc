@@ -559,9 +559,8 @@ using Range = std::function<void(int64_t, int64_t, const Sums<E>&, int32_t*, E*)
 // across the boundary: a few percent of its entries for particles in
 // spatial order, at most all of them otherwise), added after both halves in
 // list order. The halves run on two threads (``pool``) or one; the bits are the
-// same. (A scratch of the second half's rows, zeroed and added every call, was
-// 12 B per sphere and 4% of the step at 10^6 spheres: benchmarks/README.md,
-// "Forces as rows".)
+// same. (A scratch of the second half's rows, zeroed and added every call, held
+// 12 B per sphere at 10^6 spheres: benchmarks/README.md, "Forces as rows".)
 template <typename E>
 void halves(int64_t n, int64_t groups, int64_t q, int64_t listed, const int32_t* ends,
             const int32_t* other_ends, const Sums<E>& sums, int32_t* count, E* worst,
