@@ -23,7 +23,6 @@ or of the centre distance: float32 resolves overlaps of 1e-10 m between
 from __future__ import annotations
 
 import functools
-import operator
 from typing import NamedTuple
 
 import jax
@@ -385,7 +384,8 @@ def _sum_rows(terms):
     fusion and is better left to XLA (:func:`contact_forces`)."""
     if len(terms) == 1:
         return terms[0]
-    return functools.reduce(operator.add, [V3.from_array(a, axis=1) for a in terms]).stack(axis=1)
+    columns = [V3.from_array(a, axis=1) for a in terms]
+    return sum(columns[1:], columns[0]).stack(axis=1)
 
 
 def _contact_terms(state: State, params: Params, system: System, vel, spin, time):
