@@ -29,7 +29,17 @@ LIGGGHTS on one core runs the same box (``peers/scaling/in.periodic``,
 1000 steps after 200) once jaxdem's process has ended, and the row gets its
 ``liggghts`` figures and ``ratio_to_liggghts`` (``"absent"`` without it).
 
-``--quick``: sizes 2000 and 16000. One size alone: ``--one N``.
+The paired timing (with two sizes or more; ``--no-paired`` skips it): one more process builds
+the smallest and the largest system and times their chunks alternately
+(``--repeats`` rounds, the small chunk five times before each large one),
+so that this machine's two speed modes (benchmarks/README.md, "Two speeds
+per process"), which change a single size's figure by up to 2x, meet both
+alike; the last line's ``paired`` holds every round's figures and ratio,
+and ``cost_exponent_paired`` the exponent of the ratio of each size's best
+round (the slow mode only adds time), the figure to read for the goal.
+
+``--quick``: sizes 2000 and 16000. One size alone: ``--one N``; two sizes
+paired alone: ``--pair N1,N2``.
 """
 
 from __future__ import annotations
@@ -221,11 +231,74 @@ def one(n: int, chunk: int, repeats: int, dtype_name: str, springs: str = "used"
     }
 
 
+def pair(small: int, large: int, chunk: int, repeats: int, dtype_name: str, springs: str) -> dict:
+    """The cost per particle-step of ``large`` over ``small``, timed alternately in this process."""
+    import dataclasses
+
+    from _common import apply_dtype
+
+    dtype = apply_dtype(dtype_name)
+    import jax
+
+    from jaxdem.internal import compiled_chunk, release_freed
+
+    def advance(s):
+        release_freed(s)
+        return dataclasses.replace(s, state=compiled_chunk(s, chunk)(s.state))
+
+    def timed(s):
+        t0 = time.perf_counter()
+        s = advance(s)
+        jax.block_until_ready(s.state.pos)
+        return s, time.perf_counter() - t0
+
+    sims = []
+    for n in (small, large):
+        sim = build(max(round(n ** (1 / 3)), 2), dtype, springs)
+        sim = advance(sim)  # compiled, and one chunk run
+        if bool(sim.state.nbrs.overflow):
+            sim = advance(sim.rebuild_neighbors())
+        sims.append(sim)
+    a, b = sims
+    ratios, small_us, large_us = [], [], []
+    for _ in range(repeats):
+        walls = []
+        for _ in range(5):
+            a, w = timed(a)
+            walls.append(w)
+        b, w_large = timed(b)
+        us_a = 1e6 * statistics.median(walls) / chunk / a.state.n
+        us_b = 1e6 * w_large / chunk / b.state.n
+        small_us.append(round(us_a, 4))
+        large_us.append(round(us_b, 4))
+        ratios.append(round(us_b / us_a, 3))
+    if bool(a.state.nbrs.overflow) or bool(b.state.nbrs.overflow):
+        raise RuntimeError("neighbour overflow in the timed chunks: raise the headroom")
+    # The best of each size: the machine's slow mode only ever adds time, and with the
+    # sizes alternated each meets the fast mode in some round.
+    ratio = min(large_us) / min(small_us)
+    return {
+        "n_spheres": [a.state.n, b.state.n],
+        "us_per_particle_step": [small_us, large_us],
+        "ratios": ratios,
+        "median_ratio": statistics.median(ratios),
+        "cost_ratio": round(ratio, 3),
+        "cost_exponent": round(1.0 + math.log(ratio) / math.log(b.state.n / a.state.n), 3),
+    }
+
+
 def main():
     parser = base_argparser("scaling", __doc__)
     parser.add_argument("--sizes", default=None, help="sphere counts (1e4,1e5,1e6; quick 2e3,16e3)")
     parser.add_argument("--chunk", type=int, default=200, help="steps per compiled chunk (200)")
     parser.add_argument("--one", type=float, default=None, help="measure one size here")
+    parser.add_argument("--pair", default=None, help="N1,N2: time these two sizes alternately here")
+    parser.add_argument(
+        "--no-paired",
+        dest="paired",
+        action="store_false",
+        help="skip the paired timing of the smallest and largest size",
+    )
     parser.add_argument("--vs-liggghts", action="store_true",
                         help="time LIGGGHTS too, at the sizes up to 2e5")  # fmt: skip
     parser.add_argument("--springs", choices=("used", "all"), default="used",
@@ -234,6 +307,10 @@ def main():
     args = parser.parse_args()
     if args.one is not None:
         print(json.dumps(one(int(args.one), args.chunk, args.repeats, args.dtype, args.springs)))
+        return
+    if args.pair is not None:
+        small, large = (int(float(n)) for n in args.pair.split(","))
+        print(json.dumps(pair(small, large, args.chunk, args.repeats, args.dtype, args.springs)))
         return
     sizes = args.sizes or ("2e3,16e3" if args.quick else "1e4,1e5,1e6")
     sizes = [int(float(s)) for s in sizes.split(",")]
@@ -270,8 +347,22 @@ def main():
         exponent = 1.0 + math.log(b["us_per_particle_step"] / a["us_per_particle_step"]) / math.log(
             b["n_spheres"] / a["n_spheres"]
         )
+    paired = None
+    if args.paired and len(sizes) >= 2:
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--pair", f"{sizes[0]},{sizes[-1]}",
+               "--chunk", str(args.chunk), "--repeats", str(args.repeats), "--dtype", args.dtype,
+               "--springs", args.springs]  # fmt: skip
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            paired = {"error": proc.stderr.strip().splitlines()[-1:]}
+        else:
+            paired = json.loads(proc.stdout.strip().splitlines()[-1])
+            print(f"paired in one process: cost ratios {paired['ratios']}, "
+                  f"exponent {paired['cost_exponent']}", flush=True)  # fmt: skip
     emit({"bench": "scaling", "device": device_kind(), "dtype": args.dtype,
-          "springs": args.springs, "sizes": rows,
+          "springs": args.springs, "sizes": rows, "paired": paired,
+          "cost_exponent_paired": None if not paired or "error" in paired
+          else paired["cost_exponent"],
           "cost_exponent": None if exponent is None else round(exponent, 3),
           "cost_ratio_largest_to_smallest": None if len(ok) < 2 else round(
               ok[-1]["us_per_particle_step"] / ok[0]["us_per_particle_step"], 3)})  # fmt: skip

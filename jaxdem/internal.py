@@ -20,8 +20,9 @@ instead of from private modules (``tests/test_architecture.py`` checks).
   them: by the compiled kernels of :mod:`jaxdem.engine.body_kernel` where they
   apply), ``naive_member_search`` (the search baseline the segment sums are
   measured against), ``RotationSolver``, ``quat_rotate``.
-- Neighbour lists (:mod:`jaxdem.neighbors.lists`): ``build_neighbors``,
-  ``remap_history``.
+- Neighbour lists (:mod:`jaxdem.neighbors.lists`): ``build_neighbors`` (as
+  the step builds them: the cell search by the compiled kernel of
+  :mod:`jaxdem.engine.pair_kernel` where it applies), ``remap_history``.
 - Scenarios (:mod:`jaxdem.scenarios`): ``get_scenario``, ``BoxFill``,
   ``Collapse``, ``mean_and_stderr`` of the experiment tables, and the
   Brazil-nut bed's contact settings ``BRAZIL_NUT_GRAVEL``
@@ -30,13 +31,16 @@ instead of from private modules (``tests/test_architecture.py`` checks).
 
 from __future__ import annotations
 
+import functools
+
+from .engine import pair_kernel as _pair_kernel
 from .engine.body_kernel import body_sums, member_motion, rotate_bodies
 from .engine.forces import accelerations, contact_forces, gravity_field
 from .engine.heap import release_freed
 from .engine.runner import _scan, _specialized
 from .gravity import tree as gravity_tree
 from .gravity.field import gravity_accelerations
-from .neighbors.lists import build as build_neighbors
+from .neighbors.lists import build as _build_neighbors
 from .neighbors.lists import remap_history
 from .physics.bodies import naive_member_search
 from .physics.rigid import RotationSolver, quat_rotate
@@ -45,6 +49,8 @@ from .scenarios._experiments import mean_and_stderr
 from .scenarios.box_fill import BoxFill
 from .scenarios.brazil_nut import GRAVEL as BRAZIL_NUT_GRAVEL
 from .scenarios.collapse import Collapse
+
+build_neighbors = functools.partial(_build_neighbors, search=_pair_kernel.cell_pairs)
 
 __all__ = [
     "compiled_chunk",

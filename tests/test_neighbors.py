@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
+from jaxdem.engine import pair_kernel
 from jaxdem.neighbors import lists as nb
 from jaxdem.physics.contact import ContactHistory
 
@@ -22,6 +23,10 @@ R = 0.01  # sphere radius [m]
 RHO = 2700.0  # density [kg/m^3]
 
 _build = jax.jit(nb.build, static_argnums=3)
+# as the engine builds them: the cell search by the compiled CPU kernel where it applies
+_build_engine = jax.jit(
+    functools.partial(nb.build, search=pair_kernel.cell_pairs), static_argnums=3
+)
 _remap = jax.jit(nb.remap_history, static_argnums=4)
 
 
@@ -164,6 +169,11 @@ def test_backend_matches_bruteforce(backend, kind, periodic_box):
     lo = np.asarray(nbrs.lo)
     counts = np.bincount(lo[lo < N_PACK], minlength=N_PACK)
     assert int(nbrs.max_count) == counts.max()
+    if backend == "cell":  # the compiled search: the same lists, far from the origin and
+        # with positions given outside the periodic box included
+        engine = _build_engine(jnp.asarray(pos), jnp.asarray(radius), jnp.arange(N_PACK), cfg)
+        for a, b in zip(jax.tree.leaves(engine), jax.tree.leaves(nbrs), strict=True):
+            np.testing.assert_array_equal(a, b)
     if periodic_box is not None:  # some pairs really are across a face
         x = np.asarray(pos, np.float64)
         direct = {(i, j) for i, j in listed_pairs(nbrs)

@@ -445,6 +445,62 @@ def test_largest_motion_is_the_skin_tests(dtype, periodic, n):
     assert np.isnan(float(moved)) and np.isnan(float(speed))
 
 
+# (periodic, groups, n_large, capacity, cell_capacity, pair list per particle, n)
+_SEARCHES = {
+    "periodic": (True, 1, 0, 12, 16, 6, 3000),
+    "free, hash keys shared": (False, 1, 0, 12, 16, 6, 3000),
+    "free, three groups": (False, 3, 0, 12, 16, 6, 3000),
+    "periodic, two groups": (True, 2, 0, 12, 16, 6, 3000),
+    "large particles last": (False, 1, 3, 12, 16, 6, 2000),
+    "slots overflow": (False, 1, 0, 2, 16, 6, 3000),
+    "cells overflow": (True, 1, 0, 12, 2, 6, 3000),
+    "pair list overflows": (True, 1, 0, 12, 16, 0.2, 3000),
+    "two halves": (True, 1, 0, 12, 16, 6, 20000),
+    "one particle": (False, 1, 0, 12, 16, 6, 1),
+}
+
+
+@needs_kernel
+@pytest.mark.parametrize("case", list(_SEARCHES))
+def test_cell_search_is_the_jax_search(dtype, case):
+    """The compiled cell search gives the JAX search's lists entry for entry, and
+    its counts (pairs, slots, occupancy), overflowing ones included: in a periodic
+    box, in free space where a 4096-key table makes neighbour cells share keys,
+    for packed groups, with large particles tested directly, with every capacity
+    too small, with the particles in two halves on two threads, and under vmap."""
+    from jaxdem.neighbors import lists
+
+    periodic, groups, n_large, cap, cell_cap, per, n = _SEARCHES[case]
+    rng = np.random.default_rng(7)
+    side = (n / 0.3) ** (1 / 3) * 1.6e-3
+    pos = rng.uniform(0.0, side, (n, 3))
+    radius = np.full(n, 1e-3)
+    radius[n - n_large :] = 5e-3
+    body = np.arange(n)
+    body[1:10:2] = body[0:9:2]  # some pairs of one body
+    cfg = NeighborConfig(
+        capacity=cap, pair_capacity=max(int(per * n), 1), wall_capacity=8, skin=2e-4,
+        cell_size=max(2.2e-3, side / 40), cell_capacity=cell_cap, table_size=1 << 12,
+        periodic_box=(side,) * 3 if periodic else None, n_large=n_large, groups=groups,
+    )  # fmt: skip
+    args = (jnp.asarray(pos, dtype), jnp.asarray(radius, dtype), jnp.asarray(body, jnp.int32))
+    margin = jnp.asarray(3e-5, dtype)
+    want = jax.jit(lists.cell_pairs, static_argnums=3)(*args, cfg, margin)
+    got = jax.jit(pair_kernel.cell_pairs, static_argnums=3)(*args, cfg, margin)
+    for w, g in zip(want, got, strict=True):
+        assert g.dtype == jnp.int32 and g.shape == w.shape
+        np.testing.assert_array_equal(g, w)
+    n_pairs, most, occupancy = (int(a) for a in want[2:])
+    overflows = (n_pairs > cfg.pair_capacity, most > cap, occupancy > cell_cap)
+    assert any(overflows) == ("overflow" in case)
+    assert n == 1 or n_pairs > 0
+    if case == "periodic":  # under vmap: each member its own search
+        margins = jnp.asarray([0.0, 3e-5, 2e-4], dtype)
+        search = lambda f: jax.vmap(lambda m: f(*args, cfg, m))(margins)  # noqa: E731
+        for w, g in zip(search(lists.cell_pairs), search(pair_kernel.cell_pairs), strict=True):
+            np.testing.assert_array_equal(g, w)
+
+
 def _bodies_case(dtype, n_bodies=300, n=2400, seed=5):
     """Bodies in random poses and members with random body ids (not sorted)."""
     from jaxdem.physics.bodies import Bodies

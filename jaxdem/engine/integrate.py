@@ -52,7 +52,7 @@ def _rebuild(state: State, pos, wall_pos, params: Params, system: System, reach)
     cfg = system.neighbors
     fresh = nb.build(
         pos, state.radius, state.body, cfg, wall_pos, params.walls.normal, state.nbrs.n_builds,
-        reach,
+        reach, search=_kernel.cell_pairs,
     )  # fmt: skip
     pairs, walls = nb.remap_history(
         state.nbrs, fresh, state.contacts.pairs, state.contacts.walls, params.walls.count

@@ -3,7 +3,8 @@
 // particle-wall list, registered with XLA through its FFI (jax.ffi); and the
 // skin test's two maxima (``largest_motion``); and the member broadcasts, body
 // sums and torque-free rotation of rigid aggregates (``member_motion``,
-// ``body_sums``, ``rotate_bodies``), at the end of this file.
+// ``body_sums``, ``rotate_bodies``), and the cell search's pair list
+// (``cell_pairs``), at the end of this file.
 //
 // The same arithmetic as the JAX law (jaxdem/physics/contact.py, the pair
 // geometry of jaxdem/engine/forces.py and the float pairs of
@@ -1361,6 +1362,255 @@ ffi::Error BodySums(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::Remainin
   });
 }
 
+// The cell search's pair list (jaxdem/neighbors/lists.py, ``cell_pairs``; the
+// ``"cell"`` backend of ``build``): the particles binned by cell key (a stable
+// counting sort, as the JAX ``argsort``), each particle's candidates read from
+// its 27 neighbour cells in the same order, tested by the same mask, compacted
+// into at most ``capacity`` slots (every kept candidate counted, for overflow),
+// repeats from shared hash keys dropped, the large particles tested directly,
+// and the slots flattened particle by particle into the pair list. XLA ran the
+// 27 blocks as masked (cell_capacity, N) arrays and a sort: about 1.7 us a
+// sphere for a rebuild (benchmarks/README.md, "The neighbour build in the
+// kernel's library"). Same lists as the JAX search, pair for pair (a pair whose
+// distance lies within an ulp of its reach may differ by how each rounds).
+struct CellOptions {
+  int64_t capacity, pair_capacity, cell_capacity, table_size, n_large, groups;
+  bool periodic, drop_repeats;
+  double box[3];
+  int64_t grid[3];
+  double cell_size;
+};
+
+constexpr uint32_t kHashPrimes[4] = {73856093u, 19349663u, 83492791u, 49979687u};
+
+// XLA's float-to-int32 conversion: saturating, NaN to 0.
+template <typename E>
+inline int32_t to_int32(E v) {
+  if (v != v) return 0;
+  if (v <= E(std::numeric_limits<int32_t>::min())) return std::numeric_limits<int32_t>::min();
+  if (v >= E(std::numeric_limits<int32_t>::max())) return std::numeric_limits<int32_t>::max();
+  return static_cast<int32_t>(v);
+}
+
+// int32 arithmetic that wraps, as XLA's does.
+inline int32_t wrap_add(int32_t a, int32_t b) {
+  return static_cast<int32_t>(static_cast<uint32_t>(a) + static_cast<uint32_t>(b));
+}
+inline int32_t wrap_mul(int32_t a, uint32_t b) {
+  return static_cast<int32_t>(static_cast<uint32_t>(a) * b);
+}
+inline int32_t floor_mod(int32_t a, int32_t g) {  // jnp.mod: the sign of the divisor
+  const int32_t r = a % g;
+  return (r != 0 && ((r < 0) != (g < 0))) ? r + g : r;
+}
+
+// lists._cell_keys for one cell.
+inline int32_t cell_key(const CellOptions& o, const int32_t (&c)[3], int32_t group) {
+  if (o.periodic) {
+    int32_t k = group;
+    for (int a = 0; a < 3; ++a) {
+      const int32_t g = static_cast<int32_t>(o.grid[a]);
+      k = wrap_add(wrap_mul(k, static_cast<uint32_t>(g)), floor_mod(c[a], g));
+    }
+    return k;
+  }
+  int32_t h = wrap_mul(c[0], kHashPrimes[0]) ^ wrap_mul(c[1], kHashPrimes[1]) ^
+              wrap_mul(c[2], kHashPrimes[2]);
+  if (o.groups > 1) h ^= wrap_mul(group, kHashPrimes[3]);
+  return h & static_cast<int32_t>(o.table_size - 1);
+}
+
+template <typename E>
+struct CellSearch {
+  const CellOptions& o;
+  int64_t n, first, per_group;
+  const E *pos, *radius;
+  const int32_t* body;
+  E margin, box[3];
+  std::vector<int32_t> cells, order, counts, starts;
+
+  int32_t group(int64_t i) const { return o.groups > 1 ? static_cast<int32_t>(i / per_group) : 0; }
+
+  // lists._pair_mask for candidate c of particle p (c > p and the rest)
+  bool near(int64_t p, int64_t c) const {
+    if (c <= p || body[c] == body[p]) return false;
+    if (o.groups > 1 && group(c) != group(p)) return false;
+    E d[3];
+    for (int a = 0; a < 3; ++a) {
+      d[a] = pos[3 * c + a] - pos[3 * p + a];
+      if (o.periodic) d[a] = d[a] - box[a] * std::nearbyint(d[a] / box[a]);
+    }
+    const E d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+    const E reach = radius[p] + radius[c] + margin;
+    return d2 < reach * reach;
+  }
+
+  // The particles binned: keys, a stable counting sort, each key's count and start.
+  void bin() {
+    const int64_t keys = o.periodic ? o.groups * o.grid[0] * o.grid[1] * o.grid[2] : o.table_size;
+    // lists._cell_blocks: a product with the reciprocal side rounded once, as XLA
+    // would make of a division by a constant anyway
+    E inv_side[3];
+    for (int a = 0; a < 3; ++a)
+      inv_side[a] = static_cast<E>(o.periodic ? static_cast<double>(o.grid[a]) / o.box[a] : 1.0 / o.cell_size);
+    cells.resize(3 * n);
+    order.resize(n);
+    counts.assign(keys, 0);
+    starts.assign(keys, 0);
+    std::vector<int32_t> key(n);
+    for (int64_t i = 0; i < n; ++i) {
+      int32_t c[3];
+      for (int a = 0; a < 3; ++a) c[a] = cells[3 * i + a] = to_int32(std::floor(pos[3 * i + a] * inv_side[a]));
+      key[i] = cell_key(o, c, group(i));
+      counts[key[i]] += 1;
+    }
+    int32_t at = 0;
+    for (int64_t k = 0; k < keys; ++k) {
+      starts[k] = at;
+      at += counts[k];
+    }
+    std::vector<int32_t> fill(starts);
+    for (int64_t i = 0; i < n; ++i) order[fill[key[i]]++] = static_cast<int32_t>(i);
+  }
+
+  // The keys of the 27 cells around cell ``c`` in the order of lists._OFFSETS (the
+  // x offset slowest), as cell_key gives them: each axis' three coordinates wrapped
+  // (or hashed) once, not each cell's three.
+  void around(const int32_t* c, int32_t group, int32_t (&keys)[27]) const {
+    int32_t axis[3][3];
+    for (int a = 0; a < 3; ++a) {
+      if (o.periodic) {
+        const int32_t g = static_cast<int32_t>(o.grid[a]), m = floor_mod(c[a], g);
+        axis[a][0] = m == 0 ? g - 1 : m - 1;
+        axis[a][1] = m;
+        axis[a][2] = m == g - 1 ? 0 : m + 1;
+      } else {
+        for (int k = 0; k < 3; ++k) axis[a][k] = wrap_mul(wrap_add(c[a], k - 1), kHashPrimes[a]);
+      }
+    }
+    const int32_t salt = o.groups > 1 ? wrap_mul(group, kHashPrimes[3]) : 0;
+    const int32_t mask = static_cast<int32_t>(o.table_size - 1);
+    const uint32_t g1 = static_cast<uint32_t>(o.grid[1]), g2 = static_cast<uint32_t>(o.grid[2]);
+    const int32_t base = wrap_mul(group, static_cast<uint32_t>(o.grid[0]));
+    for (int b = 0; b < 27; ++b) {
+      const int32_t x = axis[0][b / 9], y = axis[1][b / 3 % 3], z = axis[2][b % 3];
+      keys[b] = o.periodic ? wrap_add(wrap_mul(wrap_add(wrap_mul(wrap_add(base, x), g1), y), g2), z)
+                           : ((x ^ y ^ z) ^ salt) & mask;
+    }
+  }
+
+  // Particles [begin, end): each one's kept neighbours, in slot order, appended to
+  // ``found`` and their number to ``per``; the largest count (holes included).
+  int32_t search(int64_t begin, int64_t end, std::vector<int32_t>& found,
+                 std::vector<int32_t>& per) const {
+    const int64_t cap = o.capacity, most = o.cell_capacity;
+    int32_t largest = 0;
+    for (int64_t p = begin; p < end; ++p) {
+      const size_t mark = found.size();
+      int64_t count = 0;
+      auto take = [&](int64_t c, bool repeats) {
+        if (count < cap) {
+          bool seen = false;
+          if (repeats)
+            for (size_t s = mark; s < found.size() && !seen; ++s) seen = found[s] == c;
+          if (!seen) found.push_back(static_cast<int32_t>(c));
+        }
+        ++count;
+      };
+      if (p < first) {
+        int32_t keys[27];
+        around(&cells[3 * p], group(p), keys);
+        for (int b = 0; b < 27; ++b) {
+          const int32_t k = keys[b];
+          const int64_t start = starts[k], stop = start + std::min<int64_t>(counts[k], most);
+          for (int64_t s = start; s < stop; ++s) {
+            const int64_t j = order[s];
+            if (j < first && near(p, j)) take(j, o.drop_repeats);
+          }
+        }
+      }
+      for (int64_t j = first; j < n; ++j)  // the large particles, directly
+        if (near(p, j)) take(j, false);
+      per[p - begin] = static_cast<int32_t>(found.size() - mark);
+      largest = std::max<int32_t>(largest, static_cast<int32_t>(std::min<int64_t>(
+                                               count, std::numeric_limits<int32_t>::max())));
+    }
+    return largest;
+  }
+};
+
+template <typename E>
+ffi::Error RunCellPairs(const CellOptions& o, ffi::ThreadPool pool, ffi::RemainingArgs args,
+                        ffi::RemainingRets rets) {
+  auto in = [&](size_t i) { return args.get<ffi::AnyBuffer>(i).value(); };
+  auto out = [&](size_t i) { return rets.get<ffi::AnyBuffer>(i).value(); };
+  const auto dims = in(0).dimensions();  // pos: (N, 3) or (batch, N, 3)
+  const int64_t n = dims[dims.size() - 2];
+  const int64_t batch = n == 0 ? out(2)->element_count() : in(0).element_count() / (3 * n);
+  const int64_t P = o.pair_capacity;
+  for (int64_t b = 0; b < batch; ++b) {
+    CellSearch<E> cs{o, n, n - o.n_large, o.groups > 1 ? n / o.groups : n,
+                     data<E>(in(0)) + b * 3 * n, data<E>(in(1)) + b * n,
+                     data<int32_t>(in(2)) + b * n, data<E>(in(3))[b], {}};
+    for (int a = 0; a < 3; ++a) cs.box[a] = static_cast<E>(o.box[a]);
+    cs.bin();
+    int32_t occupancy = 0;
+    for (int32_t c : cs.counts) occupancy = std::max(occupancy, c);
+    // two halves of the particles on two threads, each into its own lists
+    const int64_t mid = n >= 2 * kThreadedPairs ? n / 2 : n;
+    std::vector<int32_t> found[2], per[2];
+    int32_t largest[2] = {0, 0};
+    per[0].resize(mid);
+    per[1].resize(n - mid);
+    std::function<void()> lower = [&]() { largest[0] = cs.search(0, mid, found[0], per[0]); };
+    std::function<void()> upper = [&]() { largest[1] = cs.search(mid, n, found[1], per[1]); };
+    if (mid < n) {
+      share<std::function<void()>>(pool, lower, upper);
+    } else {
+      lower();
+    }
+    int32_t* lo = data<int32_t>(*out(0)) + b * P;
+    int32_t* hi = data<int32_t>(*out(1)) + b * P;
+    int64_t place = 0;
+    for (int h = 0; h < 2; ++h) {
+      const int64_t base = h == 0 ? 0 : mid;
+      size_t s = 0;
+      for (int64_t i = 0; i < static_cast<int64_t>(per[h].size()); ++i) {
+        for (int32_t k = 0; k < per[h][i]; ++k, ++s, ++place) {
+          if (place < P) {
+            lo[place] = static_cast<int32_t>(base + i);
+            hi[place] = found[h][s];
+          }
+        }
+      }
+    }
+    for (int64_t q = std::min(place, P); q < P; ++q) lo[q] = hi[q] = static_cast<int32_t>(n);
+    data<int32_t>(*out(2))[b] = static_cast<int32_t>(place);
+    data<int32_t>(*out(3))[b] = std::max(largest[0], largest[1]);
+    data<int32_t>(*out(4))[b] = occupancy;
+  }
+  if (n == 0) {
+    std::fill(data<int32_t>(*out(0)), data<int32_t>(*out(0)) + out(0)->element_count(), 0);
+    std::fill(data<int32_t>(*out(1)), data<int32_t>(*out(1)) + out(1)->element_count(), 0);
+  }
+  return ffi::Error::Success();
+}
+
+ffi::Error CellPairs(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::RemainingRets rets,
+                     int64_t capacity, int64_t pair_capacity, int64_t cell_capacity,
+                     int64_t table_size, int64_t n_large, int64_t groups, bool periodic,
+                     bool drop_repeats, double box_x, double box_y, double box_z, int64_t grid_x,
+                     int64_t grid_y, int64_t grid_z, double cell_size) {
+  if (args.size() != 4 || rets.size() != 5) {
+    return ffi::Error::InvalidArgument("jaxdem cell search: expected 4 operands and 5 results");
+  }
+  CellOptions o{capacity, pair_capacity, cell_capacity, table_size, n_large, groups, periodic,
+                drop_repeats, {box_x, box_y, box_z}, {grid_x, grid_y, grid_z}, cell_size};
+  return by_dtype(args, "jaxdem cell search", [&](auto e) {
+    return RunCellPairs<decltype(e)>(o, pool, args, rets);
+  });
+}
+
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemPairForces, PairForces,
@@ -1411,3 +1661,24 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemFreeRotation, FreeRotation,
                               ffi::Ffi::Bind().RemainingArgs().RemainingRets());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemCellPairs, CellPairs,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .RemainingArgs()
+                                  .RemainingRets()
+                                  .Attr<int64_t>("capacity")
+                                  .Attr<int64_t>("pair_capacity")
+                                  .Attr<int64_t>("cell_capacity")
+                                  .Attr<int64_t>("table_size")
+                                  .Attr<int64_t>("n_large")
+                                  .Attr<int64_t>("groups")
+                                  .Attr<bool>("periodic")
+                                  .Attr<bool>("drop_repeats")
+                                  .Attr<double>("box_x")
+                                  .Attr<double>("box_y")
+                                  .Attr<double>("box_z")
+                                  .Attr<int64_t>("grid_x")
+                                  .Attr<int64_t>("grid_y")
+                                  .Attr<int64_t>("grid_z")
+                                  .Attr<double>("cell_size"));

@@ -22,11 +22,14 @@ the forward pass on the CPU when it was built; the JAX law remains:
 
 The same library holds the skin test's two maxima (:func:`largest_motion`,
 whose law is ``neighbors.lists.largest_motion``), one pass over the rows
-where XLA makes two and a transpose.
+where XLA makes two and a transpose, and the cell search's pair list
+(:func:`cell_pairs`, whose reference is ``neighbors.lists.cell_pairs``): a
+counting sort and one pass over the particles' 27 cells where XLA held
+masked blocks of candidates and a sort.
 
 Set ``JAXDEM_PAIR_KERNEL=0`` before the first step is traced to use the JAX
-law everywhere, pairs, walls and the skin test (:func:`enabled` reads it at
-trace time).
+law everywhere, pairs, walls, the skin test and the cell search (:func:`enabled`
+reads it at trace time).
 Under ``vmap`` one call evaluates every member (``vmap_method="broadcast_all"``),
 the members shared between two threads, each member's sums as in a call of
 its own.
@@ -42,9 +45,11 @@ from . import _ffi
 
 __all__ = [
     "built", "enabled", "usable", "walls_usable", "pair_forces", "wall_forces", "largest_motion",
+    "cell_pairs",
 ]  # fmt: skip
 
 _TARGET, _WALLS, _MOTION = "jaxdem_pair_forces", "jaxdem_wall_forces", "jaxdem_largest_motion"
+_CELLS = "jaxdem_cell_pairs"
 
 
 def built() -> bool:
@@ -55,6 +60,7 @@ def built() -> bool:
             ("JaxdemPairForces", _TARGET),
             ("JaxdemWallForces", _WALLS),
             ("JaxdemLargestMotion", _MOTION),
+            ("JaxdemCellPairs", _CELLS),
         ),
     )
 
@@ -227,3 +233,42 @@ def largest_motion(pos, ref_pos, vel, cfg):
         periodic=cfg.periodic_box is not None,
         box_x=np.float64(box[0]), box_y=np.float64(box[1]), box_z=np.float64(box[2]),
     )  # fmt: skip
+
+
+def cell_pairs(pos, radius, body, cfg, margin):
+    """``neighbors.lists.cell_pairs`` (the cell search's pair list), by the kernel
+    where it applies: the same lists, pair for pair.
+
+    Not differentiated (the lists are integers; the inputs' tangents are cut).
+    """
+    from ..neighbors import lists as nb
+
+    margin = jnp.asarray(margin, pos.dtype)
+    if not (enabled() and _ffi.one_float_dtype(pos, radius, margin)):
+        return nb.cell_pairs(pos, radius, body, cfg, margin)
+    periodic = cfg.periodic_box is not None
+    box = tuple(cfg.periodic_box) if periodic else (0.0, 0.0, 0.0)
+    grid = cfg.grid_shape if periodic else (1, 1, 1)
+    index = lambda shape: jax.ShapeDtypeStruct(shape, jnp.int32)  # noqa: E731
+    shapes = (index((cfg.pair_capacity,)),) * 2 + (index(()),) * 3
+    operands = (jax.lax.stop_gradient(a) for a in (pos, radius, body.astype(jnp.int32), margin))
+    return tuple(
+        jax.ffi.ffi_call(_CELLS, shapes, vmap_method="broadcast_all")(
+            *operands,
+            capacity=np.int64(cfg.capacity),
+            pair_capacity=np.int64(cfg.pair_capacity),
+            cell_capacity=np.int64(cfg.cell_capacity),
+            table_size=np.int64(cfg.table_size),
+            n_large=np.int64(cfg.n_large),
+            groups=np.int64(cfg.groups),
+            periodic=periodic,
+            drop_repeats=not periodic or min(grid) < 3,
+            box_x=np.float64(box[0]),
+            box_y=np.float64(box[1]),
+            box_z=np.float64(box[2]),
+            grid_x=np.int64(grid[0]),
+            grid_y=np.int64(grid[1]),
+            grid_z=np.int64(grid[2]),
+            cell_size=np.float64(cfg.cell_size),
+        )  # fmt: skip
+    )

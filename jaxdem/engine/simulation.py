@@ -8,6 +8,7 @@ It is itself an immutable pytree; :meth:`Simulation.run` returns a new one.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 
@@ -27,6 +28,7 @@ from ..physics.material import Material
 from ..physics.rigid import RotationSolver, quat_rotate
 from ..physics.walls import Walls, no_walls
 from . import checks
+from . import pair_kernel as _kernel
 from .capacity import HEADROOM, fit, grow
 from .compiler import jit
 from .forces import accelerations, body_forces, gravity_field, inline_field
@@ -662,7 +664,7 @@ def _reach(sim: Simulation) -> float:
     return speed * float(sim.params.dt)
 
 
-_build_jit = jax.jit(nb.build, static_argnums=3)
+_build_jit = jax.jit(functools.partial(nb.build, search=_kernel.cell_pairs), static_argnums=3)
 # Compiled, so its (K, K, N) matches are fused rather than held (op by op they
 # raised the peak memory of creating 3.4e5 spheres by a third).
 _remap_jit = jax.jit(nb.remap_history, static_argnums=4)

@@ -46,7 +46,8 @@ from ..physics.contact import ContactHistory
 from ..physics.vec import V3
 
 __all__ = [
-    "NeighborConfig", "NeighborList", "NeighborSearch", "build", "largest_motion", "needs_rebuild",
+    "NeighborConfig", "NeighborList", "NeighborSearch", "build", "cell_pairs", "largest_motion",
+    "needs_rebuild",
     "remap_history",
 ]  # fmt: skip
 
@@ -346,13 +347,16 @@ def _cell_blocks(pos_t, cfg: NeighborConfig):
     candidates that brings twice.
     """
     n = pos_t.shape[1]
+    # A product with the reciprocal side, rounded once: XLA turns a division by a
+    # constant into that product anyway, and the compiled search
+    # (engine.pair_kernel.cell_pairs) bins by the same numbers.
     if cfg.periodic_box is None:
-        side = jnp.asarray(cfg.cell_size, pos_t.dtype)
+        inv_side = jnp.asarray(1.0 / cfg.cell_size, pos_t.dtype)
     else:  # cells tile the box exactly: side L / floor(L / cell_size) >= cell_size
-        side = jnp.asarray(
-            [b / g for b, g in zip(cfg.periodic_box, cfg.grid_shape, strict=True)], pos_t.dtype
+        inv_side = jnp.asarray(
+            [g / b for b, g in zip(cfg.periodic_box, cfg.grid_shape, strict=True)], pos_t.dtype
         )[:, None]
-    cells = jnp.floor(pos_t / side).astype(jnp.int32)
+    cells = jnp.floor(pos_t * inv_side).astype(jnp.int32)
     group = group_of(jnp.arange(n, dtype=jnp.int32), n, cfg.groups) if cfg.groups > 1 else 0
     keys = _cell_keys(cells, cfg, group)
     order = jnp.argsort(keys)
@@ -445,6 +449,42 @@ def _wall_candidates(pos, radius, wall_pos, wall_normal, cfg, margin):
     return wall_p, wall_w, jnp.sum(flat).astype(jnp.int32)
 
 
+def cell_pairs(pos: Array, radius: Array, body: Array, cfg: NeighborConfig, margin):
+    """The ``"cell"`` backend's pair list: the candidates of each particle's 27
+    cells (and every large particle, ``cfg.n_large``) within ``margin`` of touching.
+
+    Returns ``lo``, ``hi`` ``(P,)`` (particle by particle, empty entries ``N``),
+    the number of pairs found (more than ``P`` if they overflow), the largest
+    count of a particle's neighbours (more than ``cfg.capacity`` if they
+    overflow) and the largest cell occupancy (more than ``cfg.cell_capacity``
+    if the cells overflow). This is the reference of the compiled CPU search
+    (``jaxdem.engine.pair_kernel.cell_pairs``), which gives the same lists.
+    """
+    n = pos.shape[0]
+    pos_t = pos.T
+    first = n - cfg.n_large  # cells pair the small particles; the large ones come below
+    own = jnp.arange(n)[None, :]
+
+    def keep(lists, cand):
+        mask = _pair_mask(pos_t, radius, body, cand, cfg, margin)
+        if first < n:
+            mask = mask & (cand < first) & (own < first)
+        return _compact_into(lists, cand, mask, cfg.capacity)
+
+    lists = (jnp.full((cfg.capacity * n,), n, jnp.int32), jnp.zeros((n,), jnp.int32))
+    block, occupancy = _cell_blocks(pos_t, cfg)
+    lists = jax.lax.fori_loop(0, 27, lambda b, ls: keep(ls, block(b)), lists)
+    if cfg.periodic_box is None or min(cfg.grid_shape) < 3:
+        lists = (_drop_repeats(lists[0].reshape(cfg.capacity, n), n).reshape(-1), lists[1])
+    if first < n:  # every particle meets the large ones directly
+        large = jnp.arange(first, n, dtype=jnp.int32)[:, None]
+        extra = jnp.broadcast_to(large, (cfg.n_large, n))
+        mask = _pair_mask(pos_t, radius, body, extra, cfg, margin)
+        lists = _compact_into(lists, extra, mask, cfg.capacity)
+    lo, hi, n_pairs = _flatten_pairs(lists[0].reshape(cfg.capacity, n), cfg.pair_capacity)
+    return lo, hi, n_pairs, jnp.max(lists[1], initial=0), occupancy
+
+
 def build(
     pos: Array,
     radius: Array,
@@ -454,51 +494,39 @@ def build(
     wall_normal: Array | None = None,
     n_builds=0,
     reach=0.0,
+    search=cell_pairs,
 ) -> NeighborList:
     """Build the neighbour lists from scratch at positions ``pos`` ``(N, 3)``.
 
     ``wall_pos`` and ``wall_normal`` ``(W, 3)`` are the walls' current points
     and normals (none if omitted). ``reach`` [m] widens the lists beyond the
     skin when one step's travel exceeds it (see :func:`needs_rebuild`).
+    ``search`` is the ``"cell"`` backend's pair search, :func:`cell_pairs` or
+    a function of its signature that gives the same lists (the engine passes
+    its compiled one).
     """
     n = pos.shape[0]
     if wall_pos is None:
         wall_pos = wall_normal = jnp.zeros((0, 3), pos.dtype)
-    pos_t = pos.T
     # Pairs within the skin, or within ``reach`` (one step's travel) if that is
     # larger: the contact law acts from half a step's travel before contact.
     margin = jnp.maximum(cfg.skin, reach)
-    first = n - cfg.n_large if cfg.backend == "cell" else n
-    own = jnp.arange(n)[None, :]
-
-    def keep(lists, cand):
-        mask = _pair_mask(pos_t, radius, body, cand, cfg, margin)
-        if first < n:  # cells pair the small particles; the large ones come below
-            mask = mask & (cand < first) & (own < first)
-        return _compact_into(lists, cand, mask, cfg.capacity)
-
-    lists = (jnp.full((cfg.capacity * n,), n, jnp.int32), jnp.zeros((n,), jnp.int32))
     if cfg.backend == "cell":
-        block, occupancy = _cell_blocks(pos_t, cfg)
+        lo, hi, n_pairs, max_count, occupancy = search(pos, radius, body, cfg, margin)
         cell_overflow = occupancy > cfg.cell_capacity
-        lists = jax.lax.fori_loop(0, 27, lambda b, ls: keep(ls, block(b)), lists)
-        if cfg.periodic_box is None or min(cfg.grid_shape) < 3:
-            lists = (_drop_repeats(lists[0].reshape(cfg.capacity, n), n).reshape(-1), lists[1])
-    elif cfg.backend == "brute":
-        occupancy, cell_overflow = jnp.asarray(n, jnp.int32), jnp.asarray(False)
-        lists = keep(lists, _candidates_brute(n))
     else:
-        from .jaxmd import candidates_jaxmd
+        if cfg.backend == "brute":
+            occupancy, cell_overflow = jnp.asarray(n, jnp.int32), jnp.asarray(False)
+            cand = _candidates_brute(n)
+        else:
+            from .jaxmd import candidates_jaxmd
 
-        cand, occupancy, cell_overflow = candidates_jaxmd(pos, radius, cfg)
-        lists = keep(lists, cand)
-    if first < n:  # every particle meets the large ones directly
-        large = jnp.arange(first, n, dtype=jnp.int32)[:, None]
-        extra = jnp.broadcast_to(large, (cfg.n_large, n))
-        mask = _pair_mask(pos_t, radius, body, extra, cfg, margin)
-        lists = _compact_into(lists, extra, mask, cfg.capacity)
-    idx, max_count = lists[0].reshape(cfg.capacity, n), jnp.max(lists[1], initial=0)
-    lo, hi, n_pairs = _flatten_pairs(idx, cfg.pair_capacity)
+            cand, occupancy, cell_overflow = candidates_jaxmd(pos, radius, cfg)
+        lists = (jnp.full((cfg.capacity * n,), n, jnp.int32), jnp.zeros((n,), jnp.int32))
+        mask = _pair_mask(pos.T, radius, body, cand, cfg, margin)
+        lists = _compact_into(lists, cand, mask, cfg.capacity)
+        max_count = jnp.max(lists[1], initial=0)
+        lo, hi, n_pairs = _flatten_pairs(lists[0].reshape(cfg.capacity, n), cfg.pair_capacity)
     wall_p, wall_w, n_wall = _wall_candidates(pos, radius, wall_pos, wall_normal, cfg, margin)
     overflow = (
         cell_overflow
