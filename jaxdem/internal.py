@@ -31,16 +31,13 @@ instead of from private modules (``tests/test_architecture.py`` checks).
 
 from __future__ import annotations
 
-import functools
-
-from .engine import pair_kernel as _pair_kernel
 from .engine.body_kernel import body_sums, member_motion, rotate_bodies
 from .engine.forces import accelerations, contact_forces, gravity_field
 from .engine.heap import release_freed
+from .engine.integrate import build_neighbors
 from .engine.runner import _scan, _specialized
 from .gravity import tree as gravity_tree
 from .gravity.field import gravity_accelerations
-from .neighbors.lists import build as _build_neighbors
 from .neighbors.lists import remap_history
 from .physics.bodies import naive_member_search
 from .physics.rigid import RotationSolver, quat_rotate
@@ -49,8 +46,6 @@ from .scenarios._experiments import mean_and_stderr
 from .scenarios.box_fill import BoxFill
 from .scenarios.brazil_nut import GRAVEL as BRAZIL_NUT_GRAVEL
 from .scenarios.collapse import Collapse
-
-build_neighbors = functools.partial(_build_neighbors, search=_pair_kernel.cell_pairs)
 
 __all__ = [
     "compiled_chunk",

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
-from jaxdem.engine import pair_kernel
+from jaxdem.engine.integrate import build_neighbors
 from jaxdem.neighbors import lists as nb
 from jaxdem.physics.contact import ContactHistory
 
@@ -24,9 +24,7 @@ RHO = 2700.0  # density [kg/m^3]
 
 _build = jax.jit(nb.build, static_argnums=3)
 # as the engine builds them: the cell search by the compiled CPU kernel where it applies
-_build_engine = jax.jit(
-    functools.partial(nb.build, search=pair_kernel.cell_pairs), static_argnums=3
-)
+_build_engine = jax.jit(build_neighbors, static_argnums=3)
 _remap = jax.jit(nb.remap_history, static_argnums=4)
 
 

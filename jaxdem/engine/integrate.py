@@ -8,6 +8,7 @@ neighbours, contacts, walls, kick (Marohnic et al. 2023, Sect. 2.1, 2.2; docs/mo
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import equinox as eqx
 import jax
@@ -48,11 +49,16 @@ def wrap_periodic(pos, pos_lo, system: System):
     return fp.fast_two_sum(hi, pos_lo + err)
 
 
+# neighbors.lists.build as the engine builds: the cell search by the compiled
+# kernel where it applies (engine.pair_kernel.cell_pairs; the same lists)
+build_neighbors = functools.partial(nb.build, search=_kernel.cell_pairs)
+
+
 def _rebuild(state: State, pos, wall_pos, params: Params, system: System, reach):
     cfg = system.neighbors
-    fresh = nb.build(
+    fresh = build_neighbors(
         pos, state.radius, state.body, cfg, wall_pos, params.walls.normal, state.nbrs.n_builds,
-        reach, search=_kernel.cell_pairs,
+        reach,
     )  # fmt: skip
     pairs, walls = nb.remap_history(
         state.nbrs, fresh, state.contacts.pairs, state.contacts.walls, params.walls.count

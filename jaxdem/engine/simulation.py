@@ -8,7 +8,6 @@ It is itself an immutable pytree; :meth:`Simulation.run` returns a new one.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import warnings
 
@@ -28,12 +27,11 @@ from ..physics.material import Material
 from ..physics.rigid import RotationSolver, quat_rotate
 from ..physics.walls import Walls, no_walls
 from . import checks
-from . import pair_kernel as _kernel
 from .capacity import HEADROOM, fit, grow
 from .compiler import jit
 from .forces import accelerations, body_forces, gravity_field, inline_field
 from .heap import expect, release_freed
-from .integrate import impulse_step, initial_history
+from .integrate import build_neighbors, impulse_step, initial_history
 from .state import Diagnostics, State
 from .system import SWITCHES, Params, System, resolved, switch_value
 
@@ -664,7 +662,7 @@ def _reach(sim: Simulation) -> float:
     return speed * float(sim.params.dt)
 
 
-_build_jit = jax.jit(functools.partial(nb.build, search=_kernel.cell_pairs), static_argnums=3)
+_build_jit = jax.jit(build_neighbors, static_argnums=3)
 # Compiled, so its (K, K, N) matches are fused rather than held (op by op they
 # raised the peak memory of creating 3.4e5 spheres by a third).
 _remap_jit = jax.jit(nb.remap_history, static_argnums=4)
