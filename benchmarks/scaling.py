@@ -94,6 +94,36 @@ def build(n_side: int, dtype, springs: str = "used"):
     )  # fmt: skip
 
 
+def n_side(n: int) -> int:
+    """The lattice side whose cube is nearest ``n`` spheres."""
+    return max(round(n ** (1 / 3)), 2)
+
+
+def exponent(ratio: float, n_small: int, n_large: int) -> float:
+    """The exponent ``p`` of a cost per particle-step ``~ N^(p - 1)`` from its ``ratio``."""
+    return 1.0 + math.log(ratio) / math.log(n_large / n_small)
+
+
+def advance(sim, chunk: int):
+    """One compiled chunk, as ``Simulation.run`` runs it (freed heap handed back first)."""
+    import dataclasses
+
+    from jaxdem.internal import compiled_chunk, release_freed
+
+    release_freed(sim)
+    return dataclasses.replace(sim, state=compiled_chunk(sim, chunk)(sim.state))
+
+
+def timed(sim, chunk: int):
+    """``advance`` and its wall time [s]."""
+    import jax
+
+    t0 = time.perf_counter()
+    sim = advance(sim, chunk)
+    jax.block_until_ready(sim.state.pos)
+    return sim, time.perf_counter() - t0
+
+
 def liggghts(n_side: int, steps: int, warm: int = 200) -> dict | str:
     """LIGGGHTS (one process) on the same box: wall time of ``steps`` steps after ``warm``.
 
@@ -145,27 +175,20 @@ def liggghts(n_side: int, steps: int, warm: int = 200) -> dict | str:
 
 def one(n: int, chunk: int, repeats: int, dtype_name: str, springs: str = "used") -> dict:
     """Measure one size in this process."""
-    import dataclasses
-
     from _common import apply_dtype
 
     dtype = apply_dtype(dtype_name)
     import jax
 
     import jaxdem as jd
-    from jaxdem.internal import build_neighbors, compiled_chunk, release_freed, remap_history
+    from jaxdem.internal import build_neighbors, compiled_chunk, remap_history
 
     jax.block_until_ready(jax.numpy.zeros(1) + 1)  # the runtime up, before any system
     base = peak_rss_mb()
-    n_side = max(round(n ** (1 / 3)), 2)
     t0 = time.perf_counter()
-    sim = build(n_side, dtype, springs)
+    sim = build(n_side(n), dtype, springs)
     jax.block_until_ready(sim.state.pos)
     create_s = time.perf_counter() - t0
-
-    def advance(s):  # as Simulation.run does per chunk
-        release_freed(s)
-        return dataclasses.replace(s, state=compiled_chunk(s, chunk)(s.state))
 
     # Compilation timed on its own: at 10^6 spheres the chunk's own time (~75 s)
     # varies by more than the compilation, so first chunk minus a timed chunk
@@ -173,20 +196,14 @@ def one(n: int, chunk: int, repeats: int, dtype_name: str, springs: str = "used"
     t0 = time.perf_counter()
     compiled_chunk(sim, chunk).lower(sim.state).compile()
     compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    sim = advance(sim)
-    jax.block_until_ready(sim.state.pos)
-    first_s = time.perf_counter() - t0
+    sim, first_s = timed(sim, chunk)
     if bool(sim.state.nbrs.overflow):  # the driver would grow the lists and redo the chunk
-        sim = sim.rebuild_neighbors()
-        sim = advance(sim)
+        sim = advance(sim.rebuild_neighbors(), chunk)
     builds0 = int(sim.state.nbrs.n_builds)
     walls = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        sim = advance(sim)
-        jax.block_until_ready(sim.state.pos)
-        walls.append(time.perf_counter() - t0)
+        sim, wall = timed(sim, chunk)
+        walls.append(wall)
     if bool(sim.state.nbrs.overflow):
         raise RuntimeError("neighbour overflow in the timed chunks: raise the headroom")
     builds = int(sim.state.nbrs.n_builds) - builds0
@@ -233,40 +250,23 @@ def one(n: int, chunk: int, repeats: int, dtype_name: str, springs: str = "used"
 
 def pair(small: int, large: int, chunk: int, repeats: int, dtype_name: str, springs: str) -> dict:
     """The cost per particle-step of ``large`` over ``small``, timed alternately in this process."""
-    import dataclasses
-
     from _common import apply_dtype
 
     dtype = apply_dtype(dtype_name)
-    import jax
-
-    from jaxdem.internal import compiled_chunk, release_freed
-
-    def advance(s):
-        release_freed(s)
-        return dataclasses.replace(s, state=compiled_chunk(s, chunk)(s.state))
-
-    def timed(s):
-        t0 = time.perf_counter()
-        s = advance(s)
-        jax.block_until_ready(s.state.pos)
-        return s, time.perf_counter() - t0
-
     sims = []
     for n in (small, large):
-        sim = build(max(round(n ** (1 / 3)), 2), dtype, springs)
-        sim = advance(sim)  # compiled, and one chunk run
+        sim = advance(build(n_side(n), dtype, springs), chunk)  # compiled, and one chunk run
         if bool(sim.state.nbrs.overflow):
-            sim = advance(sim.rebuild_neighbors())
+            sim = advance(sim.rebuild_neighbors(), chunk)
         sims.append(sim)
     a, b = sims
     ratios, small_us, large_us = [], [], []
     for _ in range(repeats):
         walls = []
         for _ in range(5):
-            a, w = timed(a)
+            a, w = timed(a, chunk)
             walls.append(w)
-        b, w_large = timed(b)
+        b, w_large = timed(b, chunk)
         us_a = 1e6 * statistics.median(walls) / chunk / a.state.n
         us_b = 1e6 * w_large / chunk / b.state.n
         small_us.append(round(us_a, 4))
@@ -283,8 +283,20 @@ def pair(small: int, large: int, chunk: int, repeats: int, dtype_name: str, spri
         "ratios": ratios,
         "median_ratio": statistics.median(ratios),
         "cost_ratio": round(ratio, 3),
-        "cost_exponent": round(1.0 + math.log(ratio) / math.log(b.state.n / a.state.n), 3),
+        "cost_exponent": round(exponent(ratio, a.state.n, b.state.n), 3),
     }
+
+
+def child(flag: str, value: str, args) -> dict:
+    """This script's ``--one`` or ``--pair`` run in a process of its own: its last line,
+    or ``{"error": [the last line of its stderr]}`` if it failed."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), flag, value, "--chunk",
+           str(args.chunk), "--repeats", str(args.repeats), "--dtype", args.dtype,
+           "--springs", args.springs]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        return {"error": proc.stderr.strip().splitlines()[-1:]}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def main():
@@ -316,15 +328,11 @@ def main():
     sizes = [int(float(s)) for s in sizes.split(",")]
     rows = []
     for n in sizes:
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--one", str(n), "--chunk",
-               str(args.chunk), "--repeats", str(args.repeats), "--dtype", args.dtype,
-               "--springs", args.springs]  # fmt: skip
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:
-            rows.append({"n_requested": n, "error": proc.stderr.strip().splitlines()[-1:]})
-            print(f"N={n}: failed: {rows[-1]['error']}", flush=True)
+        row = child("--one", str(n), args)
+        if "error" in row:
+            rows.append({"n_requested": n, **row})
+            print(f"N={n}: failed: {row['error']}", flush=True)
             continue
-        row = json.loads(proc.stdout.strip().splitlines()[-1])
         rows.append(row)
         print(f"N={row['n_spheres']:>8d}  {row['us_per_particle_step']:.4f} us/particle-step  "
               f"compile {row['compile_s']:.1f} s  create {row['create_s']:.1f} s  "
@@ -332,7 +340,7 @@ def main():
               f"({row['bytes_per_sphere_above_runtime']} above the runtime)",
               flush=True)  # fmt: skip
         if args.vs_liggghts and n <= LIGGGHTS_MAX:  # after jaxdem's process has ended
-            peer = row["liggghts"] = liggghts(max(round(n ** (1 / 3)), 2), LIGGGHTS_STEPS)
+            peer = row["liggghts"] = liggghts(n_side(n), LIGGGHTS_STEPS)
             if isinstance(peer, dict):
                 ratio = row["ratio_to_liggghts"] = round(
                     row["us_per_particle_step"] / peer["us_per_particle_step"], 3
@@ -341,29 +349,22 @@ def main():
                       f"(jaxdem / LIGGGHTS {ratio}), {peer['n_contacts']} contacts "
                       f"(jaxdem {row['n_contacts']})", flush=True)  # fmt: skip
     ok = [r for r in rows if "error" not in r]
-    exponent = None
+    p = None
     if len(ok) >= 2:
         a, b = ok[0], ok[-1]
-        exponent = 1.0 + math.log(b["us_per_particle_step"] / a["us_per_particle_step"]) / math.log(
-            b["n_spheres"] / a["n_spheres"]
-        )
+        ratio = b["us_per_particle_step"] / a["us_per_particle_step"]
+        p = exponent(ratio, a["n_spheres"], b["n_spheres"])
     paired = None
     if args.paired and len(sizes) >= 2:
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--pair", f"{sizes[0]},{sizes[-1]}",
-               "--chunk", str(args.chunk), "--repeats", str(args.repeats), "--dtype", args.dtype,
-               "--springs", args.springs]  # fmt: skip
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:
-            paired = {"error": proc.stderr.strip().splitlines()[-1:]}
-        else:
-            paired = json.loads(proc.stdout.strip().splitlines()[-1])
+        paired = child("--pair", f"{sizes[0]},{sizes[-1]}", args)
+        if "error" not in paired:
             print(f"paired in one process: cost ratios {paired['ratios']}, "
                   f"exponent {paired['cost_exponent']}", flush=True)  # fmt: skip
     emit({"bench": "scaling", "device": device_kind(), "dtype": args.dtype,
           "springs": args.springs, "sizes": rows, "paired": paired,
           "cost_exponent_paired": None if not paired or "error" in paired
           else paired["cost_exponent"],
-          "cost_exponent": None if exponent is None else round(exponent, 3),
+          "cost_exponent": None if p is None else round(p, 3),
           "cost_ratio_largest_to_smallest": None if len(ok) < 2 else round(
               ok[-1]["us_per_particle_step"] / ok[0]["us_per_particle_step"], 3)})  # fmt: skip
 

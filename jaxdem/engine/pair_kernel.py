@@ -262,7 +262,7 @@ def cell_pairs(pos, radius, body, cfg, margin):
             n_large=np.int64(cfg.n_large),
             groups=np.int64(cfg.groups),
             periodic=periodic,
-            drop_repeats=not periodic or min(grid) < 3,
+            drop_repeats=cfg.keys_repeat,
             box_x=np.float64(box[0]),
             box_y=np.float64(box[1]),
             box_z=np.float64(box[2]),

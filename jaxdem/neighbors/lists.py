@@ -116,6 +116,12 @@ class NeighborConfig(eqx.Module):
         assert self.periodic_box is not None
         return tuple(max(int(b // self.cell_size), 1) for b in self.periodic_box)
 
+    @property
+    def keys_repeat(self) -> bool:
+        """Whether two of a particle's 27 cells can share a key: the hash of free
+        space, or a periodic grid under 3 cells along an axis."""
+        return self.periodic_box is None or min(self.grid_shape) < 3
+
 
 class NeighborSearch(eqx.Module):
     """How :meth:`jaxdem.Simulation.create` searches for neighbours (the user's choices).
@@ -474,7 +480,7 @@ def cell_pairs(pos: Array, radius: Array, body: Array, cfg: NeighborConfig, marg
     lists = (jnp.full((cfg.capacity * n,), n, jnp.int32), jnp.zeros((n,), jnp.int32))
     block, occupancy = _cell_blocks(pos_t, cfg)
     lists = jax.lax.fori_loop(0, 27, lambda b, ls: keep(ls, block(b)), lists)
-    if cfg.periodic_box is None or min(cfg.grid_shape) < 3:
+    if cfg.keys_repeat:
         lists = (_drop_repeats(lists[0].reshape(cfg.capacity, n), n).reshape(-1), lists[1])
     if first < n:  # every particle meets the large ones directly
         large = jnp.arange(first, n, dtype=jnp.int32)[:, None]
